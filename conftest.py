@@ -11,3 +11,8 @@ _SRC = Path(__file__).resolve().parent / "src"
 for _pkg in sorted(_SRC.iterdir()):
     if (_pkg / _pkg.name).is_dir() and str(_pkg) not in sys.path:
         sys.path.insert(0, str(_pkg))
+
+# Shared helpers of the system tests (test/rosutil.py) are importable from every test.
+_TEST = Path(__file__).resolve().parent / "test"
+if str(_TEST) not in sys.path:
+    sys.path.insert(0, str(_TEST))

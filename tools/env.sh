@@ -1,0 +1,29 @@
+# Source this file (bash) to get the project's ROS 2 environment:
+#   . tools/env.sh
+# Uses a system ROS 2 Jazzy (/opt/ros/jazzy) when present, else the wheels in .venv,
+# then the workspace overlay install/setup.bash when it has been built.
+# Keeps DDS discovery on this machine unless the caller chose otherwise.
+
+_exo_root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+_exo_venv="${EXO_VENV:-$_exo_root/.venv}"
+
+if [ -f /opt/ros/jazzy/setup.bash ] && [ -z "${EXO_FORCE_WHEELS:-}" ]; then
+  # shellcheck disable=SC1091
+  . /opt/ros/jazzy/setup.bash
+fi
+if [ -f "$_exo_venv/bin/activate" ]; then
+  # shellcheck disable=SC1091
+  . "$_exo_venv/bin/activate"
+fi
+if [ ! -f /opt/ros/jazzy/setup.bash ] || [ -n "${EXO_FORCE_WHEELS:-}" ]; then
+  # The venv is the ROS prefix: ament_index and CMake find the wheels' packages there.
+  export AMENT_PREFIX_PATH="$_exo_venv${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}"
+  export CMAKE_PREFIX_PATH="$_exo_venv${CMAKE_PREFIX_PATH:+:$CMAKE_PREFIX_PATH}"
+fi
+if [ -f "$_exo_root/install/setup.bash" ]; then
+  # shellcheck disable=SC1091
+  . "$_exo_root/install/setup.bash"
+fi
+export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
+export PYTHONUNBUFFERED=1
+unset _exo_root _exo_venv
