@@ -18,8 +18,9 @@ if "EXO_TEST_DOMAIN_FIXED" not in os.environ:
 
 def _workspace_built() -> bool:
     try:
-        import exo_msgs.msg  # noqa: F401
         import rclpy  # noqa: F401
+
+        import exo_msgs.msg  # noqa: F401
     except ImportError:
         return False
     return True

@@ -79,9 +79,9 @@ def test_every_message_crosses_the_process_boundary(ros_node, peer):
         publishers.append(ros_node.create_publisher(type(msg), f"in/{topic}", 10))
     _wait_for_subscribers(ros_node, publishers)
     # Wait until the peer's echo publishers have matched our subscriptions too.
-    assert spin_until(
-        ros_node, lambda: all(ros_node.count_publishers(f"echo/{t}") > 0 for t in messages), 20.0
-    ), peer.output()
+    assert spin_until(ros_node, lambda: all(ros_node.count_publishers(f"echo/{t}") > 0 for t in messages), 20.0), (
+        peer.output()
+    )
     deadline = time.monotonic() + 20.0
     while len(received) < len(messages) and time.monotonic() < deadline:
         for pub, (topic, msg) in zip(publishers, messages.items(), strict=True):

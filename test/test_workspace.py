@@ -45,7 +45,9 @@ def test_package_xml_is_format_3_with_real_dependencies(package):
                     imports.update(a.name.split(".")[0] for a in node.names)
         ros_imports = {m for m in imports if m.endswith("_msgs") or m.endswith("_srvs") or m.startswith("exo_")}
         ros_imports.discard(package)
-        assert ros_imports <= depends, f"{package} imports {sorted(ros_imports - depends)} without a package.xml dependency"
+        assert ros_imports <= depends, (
+            f"{package} imports {sorted(ros_imports - depends)} without a package.xml dependency"
+        )
 
 
 @pytest.mark.parametrize("package", PACKAGES)

@@ -24,7 +24,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
-        *share_files('config', 'launch'),
+        *share_files("config", "launch"),
     ],
     install_requires=["setuptools"],
     zip_safe=True,
@@ -34,6 +34,7 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
+            "exo = exo_bringup.cli:main",
         ],
     },
 )

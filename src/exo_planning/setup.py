@@ -24,7 +24,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
-        *share_files('config'),
+        *share_files("config"),
     ],
     install_requires=["setuptools"],
     zip_safe=True,
@@ -34,6 +34,9 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
+            "task_sequencer = exo_planning.task_sequencer_node:main",
+            "teach_pose = exo_planning.teach_node:main",
+            "robot_urdf = exo_planning.urdf:main",
         ],
     },
 )

@@ -24,7 +24,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
-        *share_files('config'),
+        *share_files("config"),
     ],
     install_requires=["setuptools"],
     zip_safe=True,
@@ -33,7 +33,6 @@ setup(
     description=(here / "package.xml").read_text().split("<description>")[1].split("</description>")[0],
     license="Apache-2.0",
     entry_points={
-        "console_scripts": [
-        ],
+        "console_scripts": [],
     },
 )

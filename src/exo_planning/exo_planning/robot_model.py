@@ -14,9 +14,10 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 import yaml
@@ -117,7 +118,7 @@ class RobotModel:
             return exo + human
         raise RobotModelError(f"unknown segment set {which!r}")
 
-    def with_human(self, **changes) -> "RobotModel":
+    def with_human(self, **changes) -> RobotModel:
         """A copy with human segment fields replaced (for perturbed simulator plants).
 
         Keys: upper_arm_length_m, upper_arm_mass_kg, forearm_length_m, forearm_mass_kg.
@@ -215,7 +216,10 @@ def parse_robot_model(data: Mapping, user_profile: Mapping | None = None, user: 
             payload_mass_range_kg=tuple(float(m) for m in data["payload"]["mass_range_kg"]),
             position_limits_rad=pos,
             velocity_limits_rad_s=np.array(
-                [_positive(v, "limits.velocity_rad_s") for v in _per_joint(limits["velocity_rad_s"], "limits.velocity_rad_s")]
+                [
+                    _positive(v, "limits.velocity_rad_s")
+                    for v in _per_joint(limits["velocity_rad_s"], "limits.velocity_rad_s")
+                ]
             ),
             torque_limits_nm=np.array(
                 [_positive(v, "limits.torque_nm") for v in _per_joint(limits["torque_nm"], "limits.torque_nm")]
@@ -224,7 +228,9 @@ def parse_robot_model(data: Mapping, user_profile: Mapping | None = None, user: 
             command_gain_nm_per_unit=np.array(
                 [
                     _positive(v, "actuator.command_gain_nm_per_unit")
-                    for v in _per_joint(data["actuator"]["command_gain_nm_per_unit"], "actuator.command_gain_nm_per_unit")
+                    for v in _per_joint(
+                        data["actuator"]["command_gain_nm_per_unit"], "actuator.command_gain_nm_per_unit"
+                    )
                 ]
             ),
             user=user,

@@ -1,0 +1,298 @@
+"""The `exo` command: run an ADL task on the whole system, replay, analyse, experiment.
+
+    exo run drinking [--controller fsmc] [--gravity partial] [--hardware sim|emulated|serial]
+                     [--port PORT] [--mode lockstep|realtime] [--seed N] [--out DIR]
+                     [--time-scale S] [--user NAME] [--gui] [--no-record]
+    exo replay BAG [--rate R] [--topics ...]
+    exo analyze BAG [BAG ...] [--out DIR]
+    exo experiment benchmark-2dof --out DIR
+    exo experiment table3 --trials 12 --out DIR
+
+`exo run` starts every node as its own process (the same processes a ROS 2 launch file
+starts), waits until they have discovered each other, sends the ExecuteTask goal, shows
+the phase and progress, and stops everything cleanly at the end, on Ctrl-C, or when any
+process dies (naming it). The output folder holds bag/ (rosbag2 MCAP), report.json,
+report.md, the figures and logs/ (one log per process).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import time
+from datetime import datetime
+from pathlib import Path
+
+from exo_bringup.system import CONTROLLERS, GRAVITY_MODES, HARDWARE, MODES, OptionsError, SystemOptions, ros_args
+from exo_bringup.system import system_nodes as build_system_nodes
+
+DEFAULT_OUT_ROOT = Path("runs")
+
+
+class ProcessDied(RuntimeError):
+    """A process of the system exited while the run needed it."""
+
+
+def default_out_dir(task: str) -> Path:
+    """runs/<task>-<YYYYmmdd-HHMMSS> under the current directory (the documented default)."""
+    return DEFAULT_OUT_ROOT / f"{task}-{datetime.now().strftime('%Y%m%d-%H%M%S')}"
+
+
+def executable_path(package: str, executable: str) -> str:
+    """Where `ros2 run package executable` would find the program (ament index)."""
+    from ament_index_python.packages import get_package_prefix
+
+    path = Path(get_package_prefix(package)) / "lib" / package / executable
+    if not path.is_file():
+        raise FileNotFoundError(f"{package}/{executable} is not installed at {path}: run `make setup`")
+    return str(path)
+
+
+class Supervisor:
+    """Starts the system's processes, watches them, and stops them in reverse order."""
+
+    def __init__(self, specs, log_dir: Path, env: dict | None = None):
+        self.specs = specs
+        self.log_dir = Path(log_dir)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.env = {**os.environ, **(env or {})}
+        self.procs = []  # (spec, Popen, log file)
+
+    def start(self) -> None:
+        for spec in self.specs:
+            log = open(self.log_dir / f"{spec.name}.log", "wb")  # noqa: SIM115 - closed in stop()
+            cmd = [executable_path(spec.package, spec.executable), *ros_args(spec)]
+            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=self.env, start_new_session=True)
+            self.procs.append((spec, proc, log))
+
+    def check(self) -> None:
+        """Raise ProcessDied naming the first process that has exited."""
+        for spec, proc, _ in self.procs:
+            code = proc.poll()
+            if code is not None:
+                log = self.log_dir / f"{spec.name}.log"
+                tail = log.read_text(errors="replace").strip().splitlines()[-8:]
+                raise ProcessDied(
+                    f"process '{spec.name}' ({spec.package}/{spec.executable}) exited with code {code}; "
+                    f"log: {log}\n    " + "\n    ".join(tail)
+                )
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """SIGINT every process, newest first (the recorder, started first, stops last)."""
+        for spec, proc, _ in reversed(self.procs):
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+                deadline = time.monotonic() + timeout
+                while proc.poll() is None and time.monotonic() < deadline:
+                    time.sleep(0.02)
+                if proc.poll() is None:
+                    print(f"exo: {spec.name} did not stop on SIGINT; killing it", file=sys.stderr)
+                    proc.kill()
+                    proc.wait()
+        for _, _, log in self.procs:
+            log.close()
+
+
+def _print_progress(status) -> None:
+    bar = int(round(30 * max(0.0, min(1.0, status.progress))))
+    line = (
+        f"\r  [{'#' * bar}{'.' * (30 - bar)}] {100 * status.progress:5.1f} %  "
+        f"t = {status.elapsed:6.1f} / {status.duration:.1f} s  phase: {status.phase:<14}"
+    )
+    print(line, end="", flush=True)
+
+
+def run_task(args) -> int:
+    """`exo run`: the whole system on one ADL task; returns the process exit code."""
+    out = Path(args.out) if args.out else default_out_dir(args.task)
+    out.mkdir(parents=True, exist_ok=True)
+    bag_dir = out / "bag"
+    options = SystemOptions(
+        task=args.task,
+        controller=args.controller,
+        gravity=args.gravity,
+        hardware=args.hardware,
+        mode=args.mode,
+        port=args.port or "",
+        seed=args.seed,
+        bag_dir=str(bag_dir),
+        user=args.user or "",
+        record=not args.no_record,
+        gui=args.gui,
+        control_period_s=args.control_period,
+        autostart_sim=False,
+    )
+    try:
+        specs = build_system_nodes(options)
+    except OptionsError as exc:
+        print(f"exo run: {exc}", file=sys.stderr)
+        return 2
+    if bag_dir.exists() and any(bag_dir.iterdir()):
+        print(f"exo run: {bag_dir} already holds a recording; choose another --out", file=sys.stderr)
+        return 2
+
+    import rclpy
+    from rclpy.action import ActionClient
+    from std_srvs.srv import Trigger
+
+    from exo_msgs.action import ExecuteTask
+    from exo_msgs.msg import TaskStatus
+
+    print(f"exo run {args.task}: controller {args.controller}, gravity {args.gravity}, {args.hardware} ({args.mode})")
+    print(f"  output: {out}")
+    supervisor = Supervisor(specs, out / "logs")
+    interrupted = False
+
+    def on_sigterm(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_sigterm)
+    rclpy.init()
+    node = rclpy.create_node("exo_run")
+    result = None
+    try:
+        supervisor.start()
+        expected = {s.name for s in specs if s.is_node}
+        deadline = time.monotonic() + args.discovery_timeout
+        started = time.monotonic()
+        while True:
+            supervisor.check()
+            names = set(node.get_node_names())
+            if expected <= names and node.count_subscribers("/joint_states") >= 1:
+                break
+            if time.monotonic() > deadline:
+                raise ProcessDied(
+                    f"nodes not discovered within {args.discovery_timeout} s: missing {sorted(expected - names)}"
+                )
+            rclpy.spin_once(node, timeout_sec=0.05)
+        client = ActionClient(node, ExecuteTask, "/exo/execute_task")
+        while not client.wait_for_server(timeout_sec=0.2):
+            supervisor.check()
+            if time.monotonic() > deadline:
+                raise ProcessDied("the task sequencer's action server did not appear")
+        print(f"  all {len(expected)} nodes discovered in {time.monotonic() - started:.1f} s")
+        status_box = {}
+        node.create_subscription(TaskStatus, "/exo/task/status", lambda m: status_box.__setitem__("s", m), 10)
+
+        goal = ExecuteTask.Goal(task=args.task, time_scale=float(args.time_scale))
+        goal_future = client.send_goal_async(goal)
+        while not goal_future.done():
+            supervisor.check()
+            rclpy.spin_once(node, timeout_sec=0.05)
+        handle = goal_future.result()
+        if not handle.accepted:
+            raise ProcessDied(f"the task sequencer refused the goal {args.task!r} (see {out / 'logs'})")
+        if options.hardware == "sim":
+            start = node.create_client(Trigger, "/exo/sim/start")
+            if not start.wait_for_service(timeout_sec=10.0):
+                raise ProcessDied("the simulator's start service did not appear")
+            start_future = start.call_async(Trigger.Request())
+            while not start_future.done():
+                supervisor.check()
+                rclpy.spin_once(node, timeout_sec=0.05)
+        result_future = handle.get_result_async()
+        last_print = 0.0
+        while not result_future.done():
+            supervisor.check()
+            rclpy.spin_once(node, timeout_sec=0.05)
+            if "s" in status_box and time.monotonic() - last_print > 0.1:
+                _print_progress(status_box["s"])
+                last_print = time.monotonic()
+        result = result_future.result().result
+        print()
+        verdict = "succeeded" if result.success else "failed"
+        print(f"  task {verdict}: {result.message}")
+    except KeyboardInterrupt:
+        interrupted = True
+        print("\nexo run: interrupted; stopping every process", file=sys.stderr)
+    except (ProcessDied, FileNotFoundError) as exc:
+        print(f"\nexo run: {exc}", file=sys.stderr)
+        node.destroy_node()
+        rclpy.try_shutdown()
+        supervisor.stop()
+        return 1
+    node.destroy_node()
+    rclpy.try_shutdown()
+    supervisor.stop()
+    if interrupted:
+        return 130
+    if options.record:
+        write_reports(out, bag_dir, args)
+    return 0 if result is not None and result.success else 1
+
+
+def write_reports(out: Path, bag_dir: Path, args) -> dict:
+    """report.json, report.md and the figures, computed from the bag alone."""
+    from exo_bringup.analysis import analyze_bag, write_run_report
+
+    report = analyze_bag(bag_dir, seed=args.seed)
+    write_run_report(report, out)
+    print(f"  report: {out / 'report.json'}")
+    for joint in report["joint_names"]:
+        print(
+            f"    {joint:<20} RMSE {report['rmse_rad'][joint]:.4f} rad   "
+            f"max |e| {report['max_abs_error_rad'][joint]:.4f} rad   "
+            f"TV {report['torque_total_variation'][joint]:.1f} N m/s"
+        )
+    return report
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="exo", description="Wheelchair exoskeleton stack (Teng, Gull, Bai 2020)")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="run an ADL task on the whole system, recorded to MCAP")
+    run.add_argument("task", help="task name (drinking, eating, ...)")
+    run.add_argument("--controller", default="fsmc", choices=CONTROLLERS)
+    run.add_argument("--gravity", default="partial", choices=GRAVITY_MODES)
+    run.add_argument("--hardware", default="sim", choices=HARDWARE)
+    run.add_argument("--port", help="serial port of the device (--hardware serial)")
+    run.add_argument("--mode", default="lockstep", choices=MODES)
+    run.add_argument("--seed", type=int, default=0, help="seed of the simulator's uncertainties")
+    run.add_argument("--out", help="output folder (default: runs/<task>-<date>-<time>)")
+    run.add_argument("--time-scale", type=float, default=1.0, help="scale every task duration (0.1 = 10x shorter)")
+    run.add_argument("--user", help="user profile (config/users/NAME.yaml)")
+    run.add_argument("--control-period", type=float, default=0.002, help="control period T_s, s")
+    run.add_argument("--gui", action="store_true", help="also start the operator console")
+    run.add_argument("--no-record", action="store_true", help="do not record a bag")
+    run.add_argument("--discovery-timeout", type=float, default=60.0, help="s")
+    run.set_defaults(func=run_task)
+
+    replay = sub.add_parser("replay", help="republish a recorded bag with its timing and /clock")
+    replay.add_argument("rest", nargs=argparse.REMAINDER)
+    replay.set_defaults(func=lambda a: _delegate("exo_bringup.replay", a.rest))
+
+    analyze = sub.add_parser("analyze", help="per-joint RMSE, per phase, torque smoothness, Table III statistics")
+    analyze.add_argument("rest", nargs=argparse.REMAINDER)
+    analyze.set_defaults(func=lambda a: _delegate("exo_bringup.analysis", a.rest))
+
+    experiment = sub.add_parser("experiment", help="offline experiments of the paper (section IV, Table III)")
+    experiment.add_argument("name", choices=["benchmark-2dof", "table3"])
+    experiment.add_argument("rest", nargs=argparse.REMAINDER)
+    experiment.set_defaults(
+        func=lambda a: _delegate(
+            {"benchmark-2dof": "exo_bringup.experiments.benchmark_2dof", "table3": "exo_bringup.experiments.table3"}[
+                a.name
+            ],
+            a.rest,
+        )
+    )
+    return parser
+
+
+def _delegate(module: str, argv) -> int:
+    import importlib
+
+    return int(importlib.import_module(module).main(list(argv)) or 0)
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,181 @@
+"""The system's processes, described once (ROS-free).
+
+Both the `exo run` command and the ROS 2 launch files (launch/*.launch.py) build the
+system from `system_nodes(options)`, so the two ways of starting it cannot drift apart.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+CONTROLLERS = ("pd", "smc", "fsmc", "asmc")
+GRAVITY_MODES = ("none", "partial", "full")
+HARDWARE = ("sim", "emulated", "serial")
+MODES = ("lockstep", "realtime")
+
+#: Topics the recorder writes by default (issue 6): the control loop, the task and glove
+#: topics, the clock, diagnostics and the log.
+DEFAULT_TOPICS = (
+    "/joint_states",
+    "/exo/joint_commands",
+    "/exo/controller_state",
+    "/exo/trajectory",
+    "/exo/glove/command",
+    "/exo/glove/state",
+    "/exo/task/status",
+    "/exo/estop",
+    "/clock",
+    "/diagnostics",
+    "/rosout",
+)
+
+
+class OptionsError(ValueError):
+    """A system option is out of range; the message names it and the allowed values."""
+
+
+@dataclass(frozen=True)
+class NodeSpec:
+    """One process of the system: `ros2 run <package> <executable>` with parameters."""
+
+    package: str
+    executable: str
+    name: str
+    parameters: dict = field(default_factory=dict)
+    #: Extra command-line arguments placed before --ros-args (for non-node processes).
+    arguments: tuple = ()
+    #: False for processes that are not ROS nodes (the emulated device).
+    is_node: bool = True
+
+
+@dataclass(frozen=True)
+class SystemOptions:
+    """What `exo run` and the launch files accept."""
+
+    task: str = "drinking"
+    controller: str = "fsmc"
+    gravity: str = "partial"
+    hardware: str = "sim"
+    mode: str = "lockstep"
+    port: str = ""
+    seed: int = 0
+    bag_dir: str = ""
+    user: str = ""
+    record: bool = True
+    gui: bool = False
+    gui_port: int = 8080
+    control_period_s: float = 0.002
+    autostart_sim: bool = True
+
+    def validate(self) -> None:
+        for name, allowed in (
+            ("controller", CONTROLLERS),
+            ("gravity", GRAVITY_MODES),
+            ("hardware", HARDWARE),
+            ("mode", MODES),
+        ):
+            if getattr(self, name) not in allowed:
+                raise OptionsError(f"--{name} {getattr(self, name)!r}: choose one of {', '.join(allowed)}")
+        if self.hardware == "serial" and not self.port:
+            raise OptionsError("--hardware serial needs --port PORT (for example /dev/ttyACM0)")
+        if self.hardware != "sim" and self.mode == "lockstep":
+            raise OptionsError("--mode lockstep needs --hardware sim: a serial device runs on its own clock")
+        if self.controller == "asmc":
+            raise OptionsError(
+                "--controller asmc needs the plant's regressor, which exists only for the 2-DOF benchmark "
+                "(exo experiment benchmark-2dof)"
+            )
+        if not (self.control_period_s > 0.0):
+            raise OptionsError("control period must be positive")
+
+
+def system_nodes(options: SystemOptions) -> list:
+    """The processes of the system for these options, in start order."""
+    options.validate()
+    use_sim_time = options.hardware == "sim"
+    common = {"use_sim_time": use_sim_time}
+    user = {"user": options.user} if options.user else {}
+    nodes = []
+    if options.record:
+        nodes.append(
+            NodeSpec(
+                "exo_bringup",
+                "recorder",
+                "recorder",
+                {**common, "output_dir": str(options.bag_dir), "topics": list(DEFAULT_TOPICS)},
+            )
+        )
+    if options.hardware == "sim":
+        nodes.append(
+            NodeSpec(
+                "exo_sim",
+                "sim_node",
+                "exo_sim",
+                {
+                    "use_sim_time": False,  # it is the clock
+                    "mode": options.mode,
+                    "seed": int(options.seed),
+                    "control_period_s": options.control_period_s,
+                    "autostart": options.autostart_sim,
+                    **user,
+                },
+            )
+        )
+    else:
+        port = options.port
+        if options.hardware == "emulated":
+            port = (
+                str(Path(options.bag_dir).parent / "emulated_device.pty")
+                if options.bag_dir
+                else "/tmp/exo_emulated.pty"
+            )
+            nodes.append(
+                NodeSpec(
+                    "exo_hw_bridge",
+                    "emulated_device",
+                    "emulated_device",
+                    arguments=("--link", port, "--seed", str(options.seed)),
+                    is_node=False,
+                )
+            )
+        nodes.append(NodeSpec("exo_hw_bridge", "serial_bridge", "serial_bridge", {"port": port, **user}))
+    nodes.append(
+        NodeSpec(
+            "exo_control",
+            "joint_controller",
+            "joint_controller",
+            {
+                **common,
+                "controller": options.controller,
+                "gravity": options.gravity,
+                "control_period_s": options.control_period_s,
+                **user,
+            },
+        )
+    )
+    nodes.append(NodeSpec("exo_planning", "task_sequencer", "task_sequencer", {**common, **user}))
+    if options.gui:
+        nodes.append(NodeSpec("exo_bringup", "operator_console", "operator_console", {"port": options.gui_port}))
+    return nodes
+
+
+def ros_args(spec: NodeSpec) -> list:
+    """`--ros-args -r __node:=NAME -p key:=value ...` for a node spec."""
+    if not spec.is_node:
+        return list(spec.arguments)
+    args = list(spec.arguments) + ["--ros-args", "-r", f"__node:={spec.name}"]
+    for key, value in spec.parameters.items():
+        args += ["-p", f"{key}:={_param_literal(value)}"]
+    return args
+
+
+def _param_literal(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (list, tuple)):
+        return "[" + ",".join(_param_literal(v) for v in value) + "]"
+    if isinstance(value, str):
+        # Quoted so that YAML parses names like "none" or "1e3" as strings.
+        return "'" + value.replace("'", "''") + "'"
+    return repr(value)
