@@ -24,6 +24,10 @@ if [ -f "$_exo_root/install/setup.bash" ]; then
   # shellcheck disable=SC1091
   . "$_exo_root/install/setup.bash"
 fi
+# The `exo` command (a console script of exo_bringup, installed where `ros2 run` looks).
+if [ -d "$_exo_root/install/exo_bringup/lib/exo_bringup" ]; then
+  case ":$PATH:" in *":$_exo_root/install/exo_bringup/lib/exo_bringup:"*) ;; *) export PATH="$_exo_root/install/exo_bringup/lib/exo_bringup:$PATH" ;; esac
+fi
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
 export PYTHONUNBUFFERED=1
 unset _exo_root _exo_venv

@@ -33,6 +33,8 @@ setup(
     description=(here / "package.xml").read_text().split("<description>")[1].split("</description>")[0],
     license="Apache-2.0",
     entry_points={
-        "console_scripts": [],
+        "console_scripts": [
+            "sim_node = exo_sim.sim_node:main",
+        ],
     },
 )

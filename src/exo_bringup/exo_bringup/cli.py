@@ -96,13 +96,17 @@ class Supervisor:
             log.close()
 
 
-def _print_progress(status) -> None:
-    bar = int(round(30 * max(0.0, min(1.0, status.progress))))
-    line = (
-        f"\r  [{'#' * bar}{'.' * (30 - bar)}] {100 * status.progress:5.1f} %  "
-        f"t = {status.elapsed:6.1f} / {status.duration:.1f} s  phase: {status.phase:<14}"
-    )
-    print(line, end="", flush=True)
+def _print_progress(status, last_phase: str) -> None:
+    """A live progress bar on a terminal; one line per phase otherwise (logs, CI)."""
+    if sys.stdout.isatty():
+        bar = int(round(30 * max(0.0, min(1.0, status.progress))))
+        line = (
+            f"\r  [{'#' * bar}{'.' * (30 - bar)}] {100 * status.progress:5.1f} %  "
+            f"t = {status.elapsed:6.1f} / {status.duration:.1f} s  phase: {status.phase:<14}"
+        )
+        print(line, end="", flush=True)
+    elif status.phase != last_phase:
+        print(f"  t = {status.elapsed:6.2f} s  {100 * status.progress:5.1f} %  phase {status.phase}", flush=True)
 
 
 def run_task(args) -> int:
@@ -194,12 +198,13 @@ def run_task(args) -> int:
                 supervisor.check()
                 rclpy.spin_once(node, timeout_sec=0.05)
         result_future = handle.get_result_async()
-        last_print = 0.0
+        last_print, last_phase = 0.0, ""
         while not result_future.done():
             supervisor.check()
             rclpy.spin_once(node, timeout_sec=0.05)
             if "s" in status_box and time.monotonic() - last_print > 0.1:
-                _print_progress(status_box["s"])
+                _print_progress(status_box["s"], last_phase)
+                last_phase = status_box["s"].phase
                 last_print = time.monotonic()
         result = result_future.result().result
         print()

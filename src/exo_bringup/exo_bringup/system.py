@@ -115,6 +115,7 @@ def system_nodes(options: SystemOptions) -> list:
                 {
                     "use_sim_time": False,  # it is the clock
                     "mode": options.mode,
+                    "task": options.task,
                     "seed": int(options.seed),
                     "control_period_s": options.control_period_s,
                     "autostart": options.autostart_sim,

@@ -13,8 +13,15 @@ tasks need):
 - a new segment replaces every queued segment that starts at or after its own start time
   (so a corrected plan overrides the old one from its start on);
 - a segment with stamp 0 ("now") starts at the time of the next sample and replaces
-  everything (used for a smooth stop on cancel);
-- with no segment (at start-up or after a re-base) the reference holds a fixed pose.
+  everything (used for a smooth stop on cancel); segments added after it and before that
+  sample are applied after it, in arrival order (so a later message is never undone by an
+  earlier one);
+- with no segment (at start-up or after a re-base) the reference holds a fixed pose;
+- sample times are expected not to decrease: segments that can never be active again are
+  dropped as time passes.
+
+Bad input (a segment without start_time_s / sample, a non-finite start time, hold pose or
+sample time) raises ReferenceQueueError and changes nothing.
 
 Units: time s, positions rad, velocities rad/s, accelerations rad/s^2.
 """
@@ -22,54 +29,121 @@ Units: time s, positions rad, velocities rad/s, accelerations rad/s^2.
 from __future__ import annotations
 
 import bisect
+import math
 
 import numpy as np
 
 
+class ReferenceQueueError(ValueError):
+    """A segment, hold pose or sample time the queue cannot use; the queue is unchanged."""
+
+
+def _finite_time(value, name: str) -> float:
+    try:
+        t = float(value)
+    except (TypeError, ValueError):
+        raise ReferenceQueueError(f"{name} must be a number (s), got {value!r}") from None
+    if not math.isfinite(t):
+        raise ReferenceQueueError(f"{name} must be finite, got {t}")
+    return t
+
+
 class ReferenceQueue:
-    """Segments (objects with start_time_s and sample(t) -> (q, dq, ddq)) by start time."""
+    """Segments (objects with start_time_s, sample(t) -> (q, dq, ddq) and, for stamp-0
+    segments, shifted(t0)) by start time."""
 
     def __init__(self, hold_position):
         self._starts: list = []
         self._segments: list = []
-        self._pending_now = None
+        self._pending: list = []  # [(segment, start_now)] waiting for a stamp-0 segment's sample
         self.hold(hold_position)
 
     def hold(self, position) -> None:
         """Drop every segment and hold `position` (rad) with zero velocity."""
+        try:
+            q = np.array(position, dtype=float)
+        except (TypeError, ValueError):
+            raise ReferenceQueueError(f"hold position must be numeric, got {position!r}") from None
+        if q.ndim != 1 or q.size == 0 or not np.all(np.isfinite(q)):
+            raise ReferenceQueueError(f"hold position must be a non-empty 1-D array of finite angles, got {position!r}")
         self._starts.clear()
         self._segments.clear()
-        self._pending_now = None
-        q = np.array(position, dtype=float)
-        self._hold = (q, np.zeros_like(q), np.zeros_like(q))
+        self._pending.clear()
+        self._hold = q
 
     def add(self, segment, start_now: bool = False) -> None:
         """Queue a segment at its start time, replacing those that start at or after it.
 
         start_now: the segment's times count from the next sample time (stamp 0).
         """
+        if not callable(getattr(segment, "sample", None)):
+            raise ReferenceQueueError(f"a segment needs sample(t) -> (q, dq, ddq), got {type(segment).__name__}")
         if start_now:
-            self._pending_now = segment
+            if not callable(getattr(segment, "shifted", None)):
+                raise ReferenceQueueError("a stamp-0 segment needs shifted(start_time_s)")
+            self._pending.append((segment, True))
             return
-        start = float(segment.start_time_s)
+        start = _finite_time(getattr(segment, "start_time_s", None), "segment start_time_s")
+        if self._pending:  # after a stamp-0 segment that is not applied yet: keep arrival order
+            self._pending.append((segment, False))
+            return
+        self._insert(start, segment)
+
+    def _insert(self, start: float, segment) -> None:
         index = bisect.bisect_left(self._starts, start)
         del self._starts[index:], self._segments[index:]
         self._starts.append(start)
         self._segments.append(segment)
 
     def __len__(self) -> int:
-        return len(self._segments) + (self._pending_now is not None)
+        return len(self._segments) + len(self._pending)
 
     def sample(self, t: float):
         """(q_d, dq_d, ddq_d) at time t (s)."""
-        if self._pending_now is not None:
-            segment = self._pending_now.shifted(float(t))
-            self._pending_now = None
-            self._starts[:] = [float(t)]
-            self._segments[:] = [segment]
-        index = bisect.bisect_right(self._starts, float(t)) - 1
+        t = _finite_time(t, "sample time")
+        if self._pending:
+            pending, self._pending = self._pending, []
+            for segment, start_now in pending:
+                if start_now:
+                    self._starts[:] = [t]
+                    self._segments[:] = [segment.shifted(t)]
+                else:
+                    self._insert(float(segment.start_time_s), segment)
+        index = bisect.bisect_right(self._starts, t) - 1
         if index < 0:
-            return self._hold
+            q = self._hold.copy()
+            return q, np.zeros_like(q), np.zeros_like(q)
         if index > 0:  # segments that can never be active again are dropped
             del self._starts[:index], self._segments[:index]
-        return self._segments[0].sample(float(t))
+        return self._segments[0].sample(t)
+
+
+def segment_from_points(stamp_ns: int, times_from_start_ns, positions, velocities, accelerations):
+    """The spline a trajectory_msgs/JointTrajectory describes (ROS-free).
+
+    stamp_ns: header.stamp in ns (absolute time of time_from_start = 0); times_from_start_ns:
+    (N,) ns; positions, velocities, accelerations: (N, 3) rad, rad/s, rad/s^2 in
+    ACTUATED_JOINTS order. Both the controller node and the offline runner build their
+    references with this function, from the same integer nanoseconds, so they sample the
+    same numbers.
+    """
+    from exo_planning.trajectory import JointTrajectorySpline
+
+    rel = np.asarray(times_from_start_ns, dtype=np.int64)
+    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    return JointTrajectorySpline(
+        (rel // 1_000_000_000) + (rel % 1_000_000_000) * 1e-9,
+        positions,
+        velocities,
+        accelerations,
+        start_time_s=sec + nanosec * 1e-9,
+    )
+
+
+def spline_points_ns(spline):
+    """(stamp_ns, times_from_start_ns, q, dq, ddq) of a spline as a JointTrajectory carries it:
+    the stamp is the absolute time of the first point, times count from it."""
+    first = spline.start_time
+    stamp_ns = int(round(first * 1e9))
+    rel = np.array([int(round((t - first) * 1e9)) for t in spline.times], dtype=np.int64)
+    return stamp_ns, rel, spline.positions, spline.velocities, spline.accelerations

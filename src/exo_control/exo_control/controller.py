@@ -1,0 +1,427 @@
+"""The joint controller of the exoskeleton: law + gravity compensation + safety. ROS-free.
+
+JointController is the ONE implementation used by the ROS controller node and by the offline
+experiment runner, so a number measured offline is a number of the real stack.
+
+One cycle (compute(t, q, dq)), paper eq. (24) with the unit conversion:
+
+    q_d, dq_d      = reference.sample(t)                 (rad, rad/s; hold pose when none)
+    u              = law.step(q_d, q)                    (driver units; eqs. 10-20)
+    tau_g          = gravity_torque(q, model, mode)      (N m; eq. 23, "none"/"partial"/"full")
+    tau            = command_gain_nm_per_unit * u + tau_g  (N m; eq. 24: u_hat = u + tau_g)
+    effort_nm      = supervisor(tau)                     (saturation, soft limits, faults)
+
+The paper adds tau_g (N m) to u directly; this project reads u as a driver command and
+converts it with the model's command gain first (exo_planning robot.yaml "actuator"), so
+tau_g is never scaled. ControlOutput reports equivalent_control and switching_control in
+N m too (command gain * u_eq, command gain * u_s).
+
+Bumpless transfer: any change of controller kind, gravity mode or gains, a re-base, and the
+start-up begin a linear crossfade over transfer_time_s from the last torque sent to the new
+configuration's torque: effort = tau_from + a (tau_new - tau_from), a = (t - t_switch) /
+transfer_time_s in [0, 1]. Integral re-seeding alone cannot do it (leaving FSMC drops a
+switching term of up to rho; a gravity-mode change moves tau_g by several N m). In addition,
+entering "smc"/"fsmc" from "pd" re-seeds the integral so that S = 0 at the switch: the
+integral has wound up unused under PD, and S = 0 makes the new switching term start at 0.
+transfer_time_s = 0 disables the crossfade (the paper's law exactly, from the first sample).
+
+Re-base (after reset() or a recovered watchdog): the reference is re-based on the measured
+pose and the law is reset (integral cleared, no derivative kick), so the arm never jumps
+toward a stale reference (ros2_control issue 674). A reference with a hold(position) method
+(exo_control.reference.ReferenceQueue) is told to hold the measured pose, dropping its queued
+segments, and stays the active reference; any other reference (a plain trajectory) is
+dropped and the controller holds the measured pose itself. At start-up the law is reset the
+same way, and a reference set before the first state is kept as it is.
+
+Vectorised over a batch of trials: batch_shape=(B,) makes q, dq and every output (B, 3);
+the numbers of each trial are identical to running it alone (tested).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
+
+from .gains import GAIN_NAMES, GainError, GainSet, load_gains
+from .gravity import GRAVITY_MODES, GravityCompensator
+from .laws import CONTROLLER_KINDS, SlidingModeLaw
+from .safety import SafetyStatus, SafetySupervisor
+
+__all__ = [
+    "ASMC_REASON",
+    "ControlOutput",
+    "ControllerInputError",
+    "GainError",
+    "JointController",
+    "ModeError",
+]
+
+#: Why the exoskeleton refuses the adaptive sliding mode controller.
+ASMC_REASON = "asmc needs the plant's regressor, which exists only for the 2-DOF benchmark"
+
+
+class ModeError(ValueError):
+    """A controller kind or gravity mode the controller refuses; the mode is unchanged."""
+
+
+class ControllerInputError(ValueError):
+    """Malformed input (array shape, time stamp type, reference object); nothing changed."""
+
+
+@dataclass(frozen=True, slots=True)
+class ControlOutput:
+    """One control cycle. Arrays are (..., 3) over ACTUATED_JOINTS.
+
+    effort_nm: the joint torque to send (N m). reference_position (rad), reference_velocity
+    (rad/s), position (rad), velocity (rad/s): as used this cycle. error = q_d - q (rad),
+    error_rate (rad/s), error_integral (rad s), sliding_surface S (rad/s, eq. 10), membership
+    mu1 (eq. 19). equivalent_control and switching_control in N m (command gain * u_eq,
+    command gain * u_s); gravity_torque tau_g (N m, eq. 23). During a crossfade or in a
+    safe state effort_nm differs from equivalent + switching + gravity.
+    """
+
+    time_s: float
+    effort_nm: np.ndarray
+    reference_position: np.ndarray
+    reference_velocity: np.ndarray
+    position: np.ndarray
+    velocity: np.ndarray
+    error: np.ndarray
+    error_rate: np.ndarray
+    error_integral: np.ndarray
+    sliding_surface: np.ndarray
+    membership: np.ndarray
+    equivalent_control: np.ndarray
+    switching_control: np.ndarray
+    gravity_torque: np.ndarray
+    controller: str
+    gravity_mode: str
+    safety_state: str
+    safety_reason: str
+
+    @property
+    def effort(self) -> np.ndarray:
+        """Alias of effort_nm (the ControllerState field name)."""
+        return self.effort_nm
+
+
+def check_controller_kind(kind) -> str:
+    """Return kind if this controller runs it; ModeError (with the reason) otherwise."""
+    if kind == "asmc":
+        raise ModeError(ASMC_REASON)
+    if kind not in CONTROLLER_KINDS:
+        raise ModeError(f"unknown controller {kind!r}; choose from {', '.join(CONTROLLER_KINDS)}")
+    return kind
+
+
+def check_gravity(mode) -> str:
+    """Return mode if it is a gravity compensation mode; ModeError otherwise."""
+    if mode not in GRAVITY_MODES:
+        raise ModeError(f"unknown gravity compensation mode {mode!r}; choose from {', '.join(GRAVITY_MODES)}")
+    return mode
+
+
+class JointController:
+    """PD / SMC / FSMC joint controller with gravity compensation and a safety supervisor.
+
+    model: exo_planning RobotModel (default: load_robot_model()). gains: GainSet over the
+    three actuated joints (default: config/gains.yaml, Table II); its sampling_time_s is the
+    law's T_s. controller: "pd", "smc" or "fsmc". gravity: "none", "partial" or "full".
+    derivative: "difference" (algorithm box) or "velocity" (de = dq_d - dq).
+    batch_shape: () or (B,). watchdog_timeout_s, safe_state ("hold"/"zero"): see
+    exo_control.safety. transfer_time_s: crossfade length of a bumpless transfer (s).
+    """
+
+    def __init__(
+        self,
+        model=None,
+        gains: GainSet | None = None,
+        controller: str = "fsmc",
+        gravity: str = "full",
+        derivative: str = "difference",
+        batch_shape: tuple = (),
+        watchdog_timeout_s: float = 0.1,
+        safe_state: str = "hold",
+        transfer_time_s: float = 0.2,
+    ):
+        self._model = model if model is not None else load_robot_model()
+        self._gains = gains if gains is not None else load_gains()
+        if tuple(self._gains.joint_names) != ACTUATED_JOINTS:
+            raise GainError(f"gains must be for {list(ACTUATED_JOINTS)}, got {list(self._gains.joint_names)}")
+        self._kind = check_controller_kind(controller)
+        self._gravity = check_gravity(gravity)
+        try:
+            transfer = float(transfer_time_s)
+        except (TypeError, ValueError):
+            raise ControllerInputError(f"transfer_time_s: expected a number, got {transfer_time_s!r}") from None
+        if not np.isfinite(transfer) or transfer < 0.0:
+            raise ControllerInputError(f"transfer_time_s: must be >= 0 and finite, got {transfer_time_s!r}")
+        self._transfer = transfer
+        g = self._gains
+        self._law = SlidingModeLaw(controller, g.k1, g.k2, g.rho, g.lam, g.sampling_time_s, derivative)
+        self._batch_shape = tuple(int(b) for b in batch_shape)
+        self._shape = self._batch_shape + (3,)
+        self._gravity_model = GravityCompensator(self._model)
+        self._command_gain = np.asarray(self._model.command_gain_nm_per_unit, dtype=float).copy()
+        self._supervisor = SafetySupervisor(
+            self._model,
+            watchdog_timeout_s=watchdog_timeout_s,
+            safe_state=safe_state,
+            hold_torque=self._hold_torque,
+            batch_shape=self._batch_shape,
+        )
+        self._zeros = np.zeros(self._shape)
+        self._reference = None
+        self._hold_position: np.ndarray | None = None
+        self._started = False
+        self._rebase_pending = False
+        self._last_effort = np.zeros(self._shape)
+        self._last_reference: np.ndarray | None = None
+        self._last_t: float | None = None
+        self._last_output: ControlOutput | None = None
+        self._ramp_from: np.ndarray | None = None
+        self._ramp_start = 0.0
+
+    # ----------------------------------------------------------------- properties
+    @property
+    def model(self):
+        return self._model
+
+    @property
+    def gains(self) -> GainSet:
+        return self._gains
+
+    @property
+    def controller(self) -> str:
+        return self._kind
+
+    @property
+    def gravity_mode(self) -> str:
+        return self._gravity
+
+    @property
+    def sampling_time_s(self) -> float:
+        return self._law.sampling_time_s
+
+    @property
+    def batch_shape(self) -> tuple:
+        return self._batch_shape
+
+    @property
+    def transfer_time_s(self) -> float:
+        return self._transfer
+
+    @property
+    def reference(self):
+        """The active reference (an object with sample(t)), or None when holding a pose."""
+        return self._reference
+
+    @property
+    def status(self) -> SafetyStatus:
+        """The supervisor's status: state ("ok", "watchdog", "fault", "estop"), reason, counters."""
+        return self._supervisor.status
+
+    @property
+    def last_output(self) -> ControlOutput | None:
+        return self._last_output
+
+    # ----------------------------------------------------------------- commands
+    def set_reference(self, trajectory) -> None:
+        """Track trajectory (any object with sample(t) -> (q, dq, ddq), rad, rad/s, rad/s^2).
+
+        None holds a pose: the last reference position if there was one (no torque jump),
+        otherwise the measured pose at the next cycle. The law's integral is kept.
+        """
+        if trajectory is not None and not callable(getattr(trajectory, "sample", None)):
+            raise ControllerInputError("reference must have a sample(t) -> (q, dq, ddq) method, or be None")
+        if trajectory is None:
+            self._hold_position = None if self._last_reference is None else self._last_reference.copy()
+        self._reference = trajectory
+
+    def set_mode(self, controller: str | None = None, gravity: str | None = None) -> None:
+        """Switch the control law and/or gravity compensation without a torque jump.
+
+        controller: "pd", "smc", "fsmc" ("asmc" raises ModeError: ASMC_REASON). gravity:
+        "none", "partial", "full". Both are validated before either changes.
+        """
+        kind = self._kind if controller is None else check_controller_kind(controller)
+        mode = self._gravity if gravity is None else check_gravity(gravity)
+        if kind == self._kind and mode == self._gravity:
+            return
+        if self._kind == "pd" and kind != "pd":
+            self._law.seed_integral_for_zero_surface()
+        self._law.kind = kind
+        self._kind = kind
+        self._gravity = mode
+        self._start_ramp()
+
+    def set_gains(self, joint, k1=None, k2=None, rho=None, lam=None) -> None:
+        """Change gains of one joint (name or index), validated against the gain bounds.
+
+        k1, k2 >= 0, rho >= 0, lam > 0, all finite and below gains.bounds; GainError with the
+        reason otherwise, and the old gains stay. Crossfaded like a mode switch.
+        """
+        changes = {name: v for name, v in zip(GAIN_NAMES, (k1, k2, rho, lam), strict=True) if v is not None}
+        if not changes:
+            raise GainError("set_gains: give at least one of k1, k2, rho, lam")
+        self.set_gain_set(self._gains.with_joint(joint, **changes))
+
+    def set_gain_set(self, gains: GainSet) -> None:
+        """Replace every gain at once (same joints and sampling time); crossfaded."""
+        if not isinstance(gains, GainSet):
+            raise GainError(f"expected a GainSet, got {type(gains).__name__}")
+        if tuple(gains.joint_names) != ACTUATED_JOINTS:
+            raise GainError(f"gains must be for {list(ACTUATED_JOINTS)}, got {list(gains.joint_names)}")
+        if gains.sampling_time_s != self._law.sampling_time_s:
+            raise GainError(
+                f"sampling_time_s {gains.sampling_time_s} differs from the running {self._law.sampling_time_s};"
+                " create a new controller to change T_s"
+            )
+        self._law.set_gains(k1=gains.k1, k2=gains.k2, rho=gains.rho, lam=gains.lam)
+        self._gains = gains
+        self._start_ramp()
+
+    def estop(self, reason: str = "e-stop") -> None:
+        """Zero torque, latched until reset() (the paper's red button)."""
+        self._supervisor.estop(reason)
+
+    def reset(self) -> None:
+        """Clear e-stop and faults; the next cycle re-bases on the measured pose."""
+        self._supervisor.reset()
+        self._supervisor.consume_rebase()
+        self._rebase_pending = True
+
+    # ----------------------------------------------------------------- cycle
+    def _as_state(self, name, value) -> np.ndarray:
+        try:
+            arr = np.array(value, dtype=float)  # a copy: the output must not alias the caller's array
+        except (TypeError, ValueError):
+            raise ControllerInputError(f"{name}: expected numbers, got {value!r}") from None
+        if arr.shape != self._shape:
+            raise ControllerInputError(f"{name}: expected shape {self._shape}, got {arr.shape}")
+        return arr
+
+    def _hold_torque(self, hold_pose, q, dq) -> np.ndarray:
+        """Safe "hold" torque (N m): gravity compensation + the PD part toward hold_pose."""
+        target = np.where(np.isfinite(hold_pose), hold_pose, q)
+        gains = self._law.gains
+        pd = gains["k1"] * (target - q) - gains["k2"] * dq
+        return self._gravity_model.torque(q, self._gravity) + self._command_gain * pd
+
+    def _start_ramp(self) -> None:
+        if self._transfer > 0.0 and self._last_t is not None:
+            self._ramp_from = self._last_effort.copy()
+            self._ramp_start = self._last_t
+
+    def _rebase(self, t: float, q_valid: np.ndarray, drop_reference: bool) -> None:
+        if drop_reference:
+            hold = getattr(self._reference, "hold", None)
+            if callable(hold):
+                hold(q_valid.copy())  # a re-basable reference (e.g. ReferenceQueue) is kept
+            else:
+                self._reference = None
+        self._hold_position = q_valid.copy()
+        q_d, _ = self._sample_reference(t, q_valid)
+        self._law.reset(q_d if np.all(np.isfinite(q_d)) else q_valid, q_valid)
+        if self._transfer > 0.0:
+            self._ramp_from = self._last_effort.copy()
+            self._ramp_start = t - self._law.sampling_time_s
+        self._started = True
+        self._rebase_pending = False
+
+    def _sample_reference(self, t: float, q_valid: np.ndarray):
+        reference = self._reference
+        if reference is None:
+            if self._hold_position is None:
+                self._hold_position = q_valid.copy()
+            return self._hold_position, self._zeros
+        try:
+            t_sample = t
+            end = getattr(reference, "end_time", None)
+            if isinstance(end, (int, float)) and np.isfinite(end) and t_sample > end:
+                t_sample = float(end)  # never extrapolate past the last point
+            sample = reference.sample(t_sample)
+            q_d = np.broadcast_to(np.asarray(sample[0], dtype=float), self._shape)
+            dq_d = np.broadcast_to(np.asarray(sample[1], dtype=float), self._shape)
+        except Exception as exc:  # a broken reference is a fault with a reason, never a crash
+            self._supervisor.fault(f"reference sample failed at t = {t}: {type(exc).__name__}: {exc}")
+            fallback = self._last_reference if self._last_reference is not None else q_valid
+            return fallback, self._zeros
+        return q_d, dq_d
+
+    def compute(self, t, q, dq) -> ControlOutput:
+        """One control cycle for the joint state (t s, q rad (..., 3), dq rad/s (..., 3))."""
+        q = self._as_state("q", q)
+        dq = self._as_state("dq", dq)
+        try:
+            t = float(t)
+        except (TypeError, ValueError):
+            raise ControllerInputError(f"t: expected a number (s), got {t!r}") from None
+        sup = self._supervisor
+        with np.errstate(all="ignore"):
+            sup.check_state(t, q, dq)
+            if sup.consume_rebase():
+                self._rebase_pending = True
+            q_valid = sup.last_valid_position
+            valid = bool(np.all(np.isfinite(q_valid))) and np.isfinite(t)
+            if valid and (self._rebase_pending or not self._started):
+                self._rebase(t, q_valid, drop_reference=self._started)
+            q_d, dq_d = self._sample_reference(t, q_valid)
+            law = self._law.step(q_d, q, dq_d, dq)
+            tau_g = self._gravity_model.torque(q, self._gravity)
+            gain = self._command_gain
+            tau = gain * law.u + tau_g
+            if self._ramp_from is not None:
+                a = (t - self._ramp_start) / self._transfer
+                if a < 1.0:
+                    tau = self._ramp_from + max(a, 0.0) * (tau - self._ramp_from)
+                else:
+                    self._ramp_from = None
+            effort = sup.filter_torque(q, dq, q_d, dq_d, tau)
+            state, reason = ("ok", "") if sup.ok else (sup.status.state, sup.status.reason)
+            out = ControlOutput(
+                time_s=t,
+                effort_nm=effort,
+                reference_position=np.array(q_d),
+                reference_velocity=np.array(dq_d),
+                position=q,
+                velocity=dq,
+                error=law.error,
+                error_rate=law.error_rate,
+                error_integral=law.error_integral,
+                sliding_surface=law.sliding_surface,
+                membership=law.mu1,
+                equivalent_control=gain * law.equivalent_control,
+                switching_control=gain * law.switching_control,
+                gravity_torque=tau_g,
+                controller=self._kind,
+                gravity_mode=self._gravity,
+                safety_state=state,
+                safety_reason=reason,
+            )
+        self._last_effort = effort
+        self._last_reference = out.reference_position
+        self._last_t = t
+        self._last_output = out
+        return out
+
+    def check_watchdog(self, now) -> ControlOutput | None:
+        """Call from a timer: if no state arrived for watchdog_timeout_s, the safe output.
+
+        Returns None while states arrive in time (or before the first one); otherwise the
+        last cycle's output with effort_nm replaced by the safe torque (hold, or zero; zero
+        in an e-stop), to be sent since no cycle will.
+        """
+        if self._last_output is None or not self._supervisor.check_watchdog(now):
+            return None
+        with np.errstate(all="ignore"):
+            effort = self._supervisor.safe_output()
+        status = self._supervisor.status
+        self._last_effort = effort
+        self._last_output = replace(
+            self._last_output, effort_nm=effort, safety_state=status.state, safety_reason=status.reason
+        )
+        return self._last_output

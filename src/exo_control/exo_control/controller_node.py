@@ -1,0 +1,362 @@
+"""Joint controller node: one torque command for each joint state (paper Fig. 2, eq. 24).
+
+Interfaces (docs/interfaces.md):
+  sub  /joint_states            sensor_msgs/JointState        measured q (rad), dq (rad/s)
+  sub  /exo/trajectory          trajectory_msgs/JointTrajectory  segments; stamp = start time
+  sub  /exo/estop               std_msgs/Bool                 true latches zero torque
+  pub  /exo/joint_commands      exo_msgs/JointCommand         effort (N m); stamp = the state's
+  pub  /exo/controller_state    exo_msgs/ControllerState      every term of the law
+  pub  /diagnostics             diagnostic_msgs/DiagnosticArray loop statistics, faults
+  srv  /exo/controller/set_mode exo_msgs/srv/SetControlMode   switch law / gravity, bumpless
+  srv  /exo/controller/estop    std_srvs/srv/Trigger          e-stop (zero torque, latched)
+  srv  /exo/controller/reset    std_srvs/srv/Trigger          release; re-base on the measured pose
+
+All mathematics is exo_control.controller.JointController (ROS-free), the same object the
+offline experiment runner uses. The watchdog runs on the steady (wall) clock: sim time stops
+when the simulator stops, so it cannot tell that states stopped arriving.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool
+from std_srvs.srv import Trigger
+from trajectory_msgs.msg import JointTrajectory
+
+from exo_control.controller import ControllerInputError, JointController, ModeError
+from exo_control.gains import GainError, load_gains
+from exo_control.reference import ReferenceQueue
+from exo_msgs.msg import ControllerState, JointCommand
+from exo_msgs.srv import SetControlMode
+from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
+from exo_planning.trajectory import JointTrajectorySpline, TrajectoryError
+
+#: ROS parameter name of each gain: <joint>.<gain> (lambda is a Python keyword, so the
+#: law's argument is called lam; the parameter keeps the paper's name).
+GAIN_PARAMETERS = {"k1": "k1", "k2": "k2", "rho": "rho", "lambda": "lam"}
+CONTROLLER_FIELDS = (
+    "reference_position",
+    "reference_velocity",
+    "position",
+    "velocity",
+    "error",
+    "error_rate",
+    "sliding_surface",
+    "equivalent_control",
+    "switching_control",
+    "gravity_torque",
+    "effort",
+)
+
+
+def stamp_seconds(stamp) -> float:
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+class JointControllerNode(Node):
+    def __init__(self):
+        super().__init__("joint_controller")
+        describe = ParameterDescriptor
+        self.declare_parameter("controller", "fsmc", describe(description="control law: pd | smc | fsmc"))
+        self.declare_parameter(
+            "gravity", "partial", describe(description="gravity compensation: none | partial | full")
+        )
+        self.declare_parameter("user", "", describe(description="user profile (config/users)", read_only=True))
+        self.declare_parameter(
+            "control_period_s", 0.0, describe(description="law sampling time T_s, s (0: gains.yaml's)", read_only=True)
+        )
+        self.declare_parameter(
+            "derivative", "difference", describe(description="error rate: difference | velocity", read_only=True)
+        )
+        self.declare_parameter("watchdog_timeout_s", 0.1, describe(description="states older than this trip, s"))
+        self.declare_parameter("safe_state", "hold", describe(description="after a watchdog trip: hold | zero"))
+        self.declare_parameter("transfer_time_s", 0.2, describe(description="bumpless transfer crossfade, s"))
+        self.declare_parameter("diagnostics_period_s", 1.0, describe(description="/diagnostics period, s"))
+
+        user = self.get_parameter("user").value or None
+        self._model = load_robot_model(user=user)
+        gains = load_gains()
+        period = float(self.get_parameter("control_period_s").value)
+        if period > 0.0:
+            gains = replace(gains, sampling_time_s=period)
+        for joint_index, joint in enumerate(ACTUATED_JOINTS):
+            for param, attr in GAIN_PARAMETERS.items():
+                low, high = 0.0, float(getattr(gains.bounds, f"{attr}_max"))
+                self.declare_parameter(
+                    f"{joint}.{param}",
+                    float(getattr(gains, attr)[joint_index]),
+                    describe(
+                        description=f"{param} of {joint} (Table II); refused outside [{low}, {high}]",
+                        floating_point_range=[FloatingPointRange(from_value=float(low), to_value=float(high))],
+                    ),
+                )
+                value = float(self.get_parameter(f"{joint}.{param}").value)
+                gains = gains.with_joint(joint, **{attr: value})
+        self._controller = JointController(
+            self._model,
+            gains,
+            controller=self.get_parameter("controller").value,
+            gravity=self.get_parameter("gravity").value,
+            derivative=self.get_parameter("derivative").value,
+            watchdog_timeout_s=float(self.get_parameter("watchdog_timeout_s").value),
+            safe_state=self.get_parameter("safe_state").value,
+            transfer_time_s=float(self.get_parameter("transfer_time_s").value),
+        )
+        self._reference = None  # ReferenceQueue, made at the first state (needs the pose)
+        self._pending_segments = []
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        self._index = None  # joint order of the incoming JointState
+        self._index_names = None
+        self._last_arrival = None  # steady-clock time of the last state, s
+        self._last_stamp = None
+        self._stats = {"states": 0, "rejected_states": 0, "late_cycles": 0, "max_cycle_s": 0.0, "sum_cycle_s": 0.0}
+        self._window = (time.monotonic(), 0)
+        self._rate_hz = 0.0
+
+        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self._cmd_pub = self.create_publisher(JointCommand, "/exo/joint_commands", reliable)
+        self._state_pub = self.create_publisher(ControllerState, "/exo/controller_state", reliable)
+        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_subscription(JointState, "/joint_states", self._on_joint_state, reliable)
+        self.create_subscription(JointTrajectory, "/exo/trajectory", self._on_trajectory, 10)
+        self.create_subscription(Bool, "/exo/estop", self._on_estop_topic, 10)
+        self.create_service(SetControlMode, "/exo/controller/set_mode", self._on_set_mode)
+        self.create_service(Trigger, "/exo/controller/estop", self._on_estop_service)
+        self.create_service(Trigger, "/exo/controller/reset", self._on_reset)
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        timeout = float(self.get_parameter("watchdog_timeout_s").value)
+        self.create_timer(max(timeout / 4.0, 0.005), self._check_watchdog, clock=steady)
+        self.create_timer(
+            float(self.get_parameter("diagnostics_period_s").value), self._publish_diagnostics, clock=steady
+        )
+
+        self._cmd = JointCommand(name=list(ACTUATED_JOINTS))
+        self._state_msg = ControllerState(joint_names=list(ACTUATED_JOINTS))
+        self.get_logger().info(
+            f"joint controller: {self._controller.controller}, gravity {self._controller.gravity_mode}, "
+            f"T_s {self._controller.sampling_time_s * 1e3:.2f} ms"
+        )
+
+    # --- the control cycle ----------------------------------------------------------------
+    def _joint_order(self, names) -> np.ndarray | None:
+        if names == self._index_names:
+            return self._index
+        try:
+            index = np.array([names.index(j) for j in ACTUATED_JOINTS])
+        except ValueError:
+            return None
+        self._index, self._index_names = index, list(names)
+        return index
+
+    def _on_joint_state(self, msg: JointState):
+        arrival = time.monotonic()
+        index = self._joint_order(list(msg.name))
+        n = len(msg.name)
+        if index is None or len(msg.position) != n or len(msg.velocity) != n:
+            self._stats["rejected_states"] += 1
+            self.get_logger().error(
+                f"joint state rejected: needs {list(ACTUATED_JOINTS)} with position and velocity, got names "
+                f"{list(msg.name)}, {len(msg.position)} positions, {len(msg.velocity)} velocities",
+                throttle_duration_sec=1.0,
+            )
+            return
+        q = np.asarray(msg.position, dtype=float)[index]
+        dq = np.asarray(msg.velocity, dtype=float)[index]
+        t = stamp_seconds(msg.header.stamp)
+        if self._reference is None:
+            hold = q if np.all(np.isfinite(q)) else np.zeros(3)
+            self._reference = ReferenceQueue(hold)
+            for segment, start_now in self._pending_segments:
+                self._reference.add(segment, start_now)
+            self._pending_segments.clear()
+            self._controller.set_reference(self._reference)
+        out = self._controller.compute(t, q, dq)
+        self._last_arrival, self._last_stamp = arrival, t
+        self._publish(msg.header.stamp, out)
+        cycle = time.monotonic() - arrival
+        stats = self._stats
+        stats["states"] += 1
+        stats["sum_cycle_s"] += cycle
+        stats["max_cycle_s"] = max(stats["max_cycle_s"], cycle)
+        if cycle > self._controller.sampling_time_s:
+            stats["late_cycles"] += 1
+
+    def _publish(self, stamp, out) -> None:
+        cmd = self._cmd
+        cmd.header.stamp = stamp
+        cmd.effort = out.effort_nm.tolist()
+        self._cmd_pub.publish(cmd)
+        state = self._state_msg
+        state.header.stamp = stamp
+        for name in CONTROLLER_FIELDS:
+            setattr(state, name, getattr(out, name).tolist())
+        state.controller = out.controller
+        state.gravity = out.gravity_mode
+        state.safety_state = out.safety_state
+        state.safety_reason = out.safety_reason
+        self._state_pub.publish(state)
+
+    def _check_watchdog(self):
+        if self._last_arrival is None:
+            return
+        # Age of the last state on the steady clock, expressed on the stamp's time line.
+        now = self._last_stamp + (time.monotonic() - self._last_arrival)
+        out = self._controller.check_watchdog(now)
+        if out is not None:
+            self.get_logger().warning(f"{out.safety_reason}; output {out.safety_state}", throttle_duration_sec=1.0)
+            self._publish(self.get_clock().now().to_msg(), out)
+
+    # --- references -----------------------------------------------------------------------
+    def _on_trajectory(self, msg: JointTrajectory):
+        try:
+            segment, start_now = self._segment_from_msg(msg)
+        except (TrajectoryError, ValueError) as exc:
+            self.get_logger().error(f"trajectory rejected: {exc}")
+            return
+        if self._reference is None:
+            self._pending_segments.append((segment, start_now))
+        else:
+            self._reference.add(segment, start_now)
+
+    def _segment_from_msg(self, msg: JointTrajectory):
+        names = list(msg.joint_names)
+        if sorted(names) != sorted(ACTUATED_JOINTS):
+            raise ValueError(f"joint_names must be {list(ACTUATED_JOINTS)}, got {names}")
+        if not msg.points:
+            raise ValueError("no points")
+        order = [names.index(j) for j in ACTUATED_JOINTS]
+        times, q, dq, ddq = [], [], [], []
+        for i, point in enumerate(msg.points):
+            if len(point.positions) != len(names):
+                raise ValueError(f"point {i}: {len(point.positions)} positions for {len(names)} joints")
+            times.append(point.time_from_start.sec + point.time_from_start.nanosec * 1e-9)
+            q.append([point.positions[k] for k in order])
+            dq.append([point.velocities[k] for k in order] if len(point.velocities) == len(names) else [0.0] * 3)
+            ddq.append([point.accelerations[k] for k in order] if len(point.accelerations) == len(names) else [0.0] * 3)
+        start = stamp_seconds(msg.header.stamp)
+        lower, upper = self._model.position_limits_rad[:, 0], self._model.position_limits_rad[:, 1]
+        positions = np.asarray(q, dtype=float)
+        if np.any(positions < lower) or np.any(positions > upper):
+            raise ValueError("a point lies outside the joint position limits")
+        return JointTrajectorySpline(times, positions, dq, ddq, start_time_s=start), start == 0.0
+
+    # --- modes, gains, e-stop -------------------------------------------------------------
+    def _on_set_mode(self, request, response):
+        try:
+            self._controller.set_mode(controller=request.controller or None, gravity=request.gravity or None)
+            response.accepted, response.reason = True, ""
+            self.get_logger().info(
+                f"mode: controller {self._controller.controller}, gravity {self._controller.gravity_mode}"
+            )
+        except ModeError as exc:
+            response.accepted, response.reason = False, str(exc)
+            self.get_logger().warning(f"set_mode refused: {exc}")
+        response.controller = self._controller.controller
+        response.gravity = self._controller.gravity_mode
+        return response
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        gains = self._controller.gains
+        kind, mode = None, None
+        try:
+            for p in params:
+                joint, _, gain = p.name.partition(".")
+                if joint in ACTUATED_JOINTS and gain in GAIN_PARAMETERS:
+                    value = p.value
+                    if not isinstance(value, (int, float)) or isinstance(value, bool):
+                        raise GainError(f"{p.name}: expected a number, got {value!r}")
+                    gains = gains.with_joint(joint, **{GAIN_PARAMETERS[gain]: float(value)})
+                elif p.name == "controller":
+                    kind = p.value
+                elif p.name == "gravity":
+                    mode = p.value
+                elif p.name in ("safe_state", "watchdog_timeout_s", "transfer_time_s", "diagnostics_period_s"):
+                    raise GainError(f"{p.name} can only be set at start-up")
+            if kind is not None or mode is not None:
+                self._controller.set_mode(controller=kind, gravity=mode)
+            if gains is not self._controller.gains:
+                self._controller.set_gain_set(gains)
+        except (GainError, ModeError, ControllerInputError) as exc:
+            self.get_logger().warning(f"parameter change refused: {exc}")
+            return SetParametersResult(successful=False, reason=str(exc))
+        return SetParametersResult(successful=True)
+
+    def _on_estop_topic(self, msg: Bool):
+        if msg.data:
+            self._controller.estop("e-stop topic")
+            self.get_logger().error("E-STOP (topic): zero torque, latched until /exo/controller/reset")
+
+    def _on_estop_service(self, request, response):
+        self._controller.estop("e-stop service")
+        self.get_logger().error("E-STOP (service): zero torque, latched until /exo/controller/reset")
+        response.success, response.message = True, "e-stop latched: zero torque until reset"
+        return response
+
+    def _on_reset(self, request, response):
+        before = self._controller.status.state
+        self._controller.reset()
+        if self._reference is not None and self._last_stamp is not None:
+            # Forget queued segments; the controller re-bases on the measured pose.
+            self._reference.hold(self._controller.last_output.position)
+        response.success = True
+        response.message = f"reset from {before}: holding the measured pose"
+        self.get_logger().info(response.message)
+        return response
+
+    # --- diagnostics ----------------------------------------------------------------------
+    def _publish_diagnostics(self):
+        start, count = self._window
+        now = time.monotonic()
+        states = self._stats["states"]
+        self._rate_hz = (states - count) / max(now - start, 1e-9)
+        self._window = (now, states)
+        status = self._controller.status
+        diag = DiagnosticStatus(name="exo_control: joint_controller", hardware_id="exoskeleton")
+        diag.level = DiagnosticStatus.OK if status.state == "ok" else DiagnosticStatus.ERROR
+        diag.message = status.state if not status.reason else f"{status.state}: {status.reason}"
+        mean = self._stats["sum_cycle_s"] / states if states else 0.0
+        values = {
+            "rate_hz": f"{self._rate_hz:.1f}",
+            "states": str(states),
+            "rejected_states": str(self._stats["rejected_states"]),
+            "late_cycles": str(self._stats["late_cycles"]),
+            "cycle_mean_us": f"{mean * 1e6:.1f}",
+            "cycle_max_us": f"{self._stats['max_cycle_s'] * 1e6:.1f}",
+            "controller": self._controller.controller,
+            "gravity": self._controller.gravity_mode,
+        }
+        values.update({k: str(v) for k, v in status.counters.items()})
+        diag.values = [KeyValue(key=k, value=v) for k, v in values.items()]
+        array = DiagnosticArray(status=[diag])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self._diag_pub.publish(array)
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = JointControllerNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()
