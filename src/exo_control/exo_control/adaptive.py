@@ -92,7 +92,8 @@ class AdaptiveSlidingModeController:
     regressor: callable Y(q, dq, dqr, ddqr) -> (..., n, p) with M ddqr + C dqr = Y a.
     Lambda (1/s), KD (N m s/rad): n-by-n positive definite (scalar or diagonal accepted).
     Gamma: p-by-p positive definite adaptation gain. a_hat0: initial estimate (p,) or
-    (..., p) for a batch of independent controllers. T_s: sampling period in s.
+    (..., p) for a batch of independent controllers. T_s: sampling period in s. The
+    number of joints n comes from Lambda (or KD); if both are scalars, n = 2.
     """
 
     def __init__(
@@ -115,6 +116,7 @@ class AdaptiveSlidingModeController:
             raise AdaptiveControlError(f"T_s must be a number of seconds, got {T_s!r}") from None
         if not (math.isfinite(T_s) and T_s > 0.0):
             raise AdaptiveControlError(f"T_s must be a positive finite time in s, got {T_s!r}")
+        # Number of joints from Lambda or KD; both scalar -> 2 (the benchmark arm).
         n = np.asarray(Lambda).shape[0] if np.ndim(Lambda) else np.asarray(KD).shape[0] if np.ndim(KD) else 2
         self.regressor = regressor
         self.Lambda = _gain_matrix(Lambda, n, "Lambda")
