@@ -18,8 +18,19 @@ Modes:
   callback: one DDS hop each way per cycle). A run's messages depend only on the seed, not
   on machine load. A command that does not come within command_timeout_s (wall clock) is
   counted and the step is taken with the stale-command policy below.
-- realtime: a steady-clock timer steps every control period like hardware; the command in
-  force is the newest received; a step whose answering command has not arrived is late.
+  Start: the first state is published only once a controller is connected (this node's
+  /joint_states publisher has a subscriber AND its /exo/joint_commands subscription has a
+  publisher), so the first state is not lost to DDS discovery and a run does not depend on
+  which process came up first. autostart waits for that indefinitely; /exo/sim/start waits
+  at most command_timeout_s, then starts anyway (an absent controller is then handled by
+  the timeout policy).
+- realtime: a steady-clock timer steps on the wall clock like hardware: sim time t0 + k T_s
+  follows wall time since the start; a tick that comes late takes every step that is due
+  (at most MAX_CATCH_UP_STEPS; beyond that the lost wall time is skipped and counted as
+  overruns), so a busy machine slows the plant's clock only in overruns, never silently.
+  The command in force is the newest valid one received, even when it answers an older
+  state than the last published; a step taken before the command answering the previous
+  state arrived counts as a late command.
 
 Stale-command policy (both modes): the last valid command stays in force for at most
 stale_command_limit_s of sim time, after which the simulated driver applies zero torque
@@ -27,11 +38,19 @@ stale_command_limit_s of sim time, after which the simulated driver applies zero
 wrong length, NaN or inf) are rejected with a logged reason and do not replace the last
 valid command.
 
+Reset (/exo/sim/reset) while running publishes the reset state one period later
+(t + T_s), so /joint_states and /clock stamps strictly increase and a command computed for
+the state before the reset can never be taken as the answer to the reset state.
+
+Rejected commands are logged with their reason; each kind of reason (names, length,
+non-finite) is logged at its first occurrence and then at most once per second.
+
 The physics is exo_sim.simulator.ExoSimulator, the same object the offline runner uses.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import replace
 
@@ -52,10 +71,16 @@ from exo_msgs.srv import InjectDisturbance, ResetSim, SetPayload
 from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
 from exo_planning.tasks import TaskError, load_task
 from exo_sim.scene import GloveSchedule, apply_scene, task_scene
-from exo_sim.simulator import CommandError, ExoSimulator, SimulatorError, load_sim_config
+from exo_sim.simulator import ExoSimulator, SimulatorError, load_sim_config
 
 MODES = ("lockstep", "realtime")
 GLOVE_STATE_PERIOD_S = 0.1
+#: realtime: most steps one late timer tick takes to catch up with the wall clock (40 ms at
+#: 2 ms): enough for scheduling hiccups of a loaded machine, small enough that a stalled
+#: process does not flood the controller with a burst of states.
+MAX_CATCH_UP_STEPS = 20
+#: Least wall time between two log lines of the same kind of rejected command, s.
+REJECT_LOG_PERIOD_S = 1.0
 
 
 def stamp_ns(stamp) -> int:
@@ -69,17 +94,34 @@ class SimNode(Node):
         self.declare_parameter("mode", "lockstep", d(description="lockstep | realtime", read_only=True))
         self.declare_parameter("control_period_s", 0.002, d(description="control period T_s, s", read_only=True))
         self.declare_parameter("seed", 0, d(description="seed of every random effect", read_only=True))
-        self.declare_parameter("autostart", True, d(description="start stepping at once (else /exo/sim/start)"))
-        self.declare_parameter("task", "drinking", d(description="task whose scene (bottle, mouth) is set up"))
+        # Everything below is read once at start-up: read-only, so a run-time set is refused
+        # with a reason instead of being silently ignored.
         self.declare_parameter(
-            "initial_pose", [0.0], d(description="start pose, rad (3 values; default: the task's initial pose)")
+            "autostart",
+            True,
+            d(description="start once a controller is connected (else wait for /exo/sim/start)", read_only=True),
+        )
+        self.declare_parameter(
+            "task", "drinking", d(description="task whose scene (bottle, mouth) is set up", read_only=True)
+        )
+        self.declare_parameter(
+            "initial_pose",
+            [0.0],
+            d(description="start pose, rad (3 values; default: the task's initial pose)", read_only=True),
         )
         self.declare_parameter("user", "", d(description="user profile (config/users)", read_only=True))
-        self.declare_parameter("sim_config", "", d(description="sim.yaml path (default: the package's)"))
-        self.declare_parameter("command_timeout_s", 1.0, d(description="lockstep: wall time to wait for a command, s"))
         self.declare_parameter(
-            "stale_command_limit_s", 0.05, d(description="sim time a stale command stays in force before limp, s")
+            "sim_config", "", d(description="sim.yaml path (default: the package's)", read_only=True)
         )
+        self.declare_parameter(
+            "command_timeout_s", 1.0, d(description="lockstep: wall time to wait for a command, s", read_only=True)
+        )
+        self.declare_parameter(
+            "stale_command_limit_s",
+            0.05,
+            d(description="sim time a stale command stays in force before limp, s", read_only=True),
+        )
+        self.declare_parameter("diagnostics_period_s", 1.0, d(description="/diagnostics period, s", read_only=True))
         self._mode = self.get_parameter("mode").value
         if self._mode not in MODES:
             raise ValueError(f"mode {self._mode!r}: choose one of {', '.join(MODES)}")
@@ -87,6 +129,12 @@ class SimNode(Node):
         self._period_ns = int(round(self._period * 1e9))
         self._timeout = float(self.get_parameter("command_timeout_s").value)
         self._stale_limit = float(self.get_parameter("stale_command_limit_s").value)
+        self._stale_limit_ns = int(round(self._stale_limit * 1e9))
+        if self._period_ns <= 0 or self._timeout <= 0.0 or self._stale_limit < 0.0:
+            raise ValueError(
+                "control_period_s and command_timeout_s must be > 0 and stale_command_limit_s >= 0, got "
+                f"{self._period}, {self._timeout}, {self._stale_limit}"
+            )
 
         model = load_robot_model(user=self.get_parameter("user").value or None)
         sim_config, uncertainty = load_sim_config(self.get_parameter("sim_config").value or None)
@@ -105,7 +153,7 @@ class SimNode(Node):
         self._clock_pub = self.create_publisher(ClockMsg, "/clock", 10)
         self._glove_pub = self.create_publisher(GloveState, "/exo/glove/state", 10)
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(JointCommand, "/exo/joint_commands", self._on_command, reliable)
+        self._cmd_sub = self.create_subscription(JointCommand, "/exo/joint_commands", self._on_command, reliable)
         self.create_subscription(GloveCommand, "/exo/glove/command", self._on_glove, 10)
         self.create_service(Trigger, "/exo/sim/start", self._on_start)
         self.create_service(ResetSim, "/exo/sim/reset", self._on_reset)
@@ -116,17 +164,29 @@ class SimNode(Node):
         self._clock_msg = ClockMsg()
         self._glove_schedule = GloveSchedule()
         self._last_valid_command = np.zeros(3)
-        self._last_valid_time = 0.0  # sim time of the state the last valid command answered
-        self._awaiting_ns = None  # stamp of the published state awaiting its command (lockstep)
-        self._answered = True  # realtime: the newest command answers the last state
+        self._last_valid_ns = 0  # sim time (ns) of the state the last valid command answered
+        self._awaiting_ns = None  # stamp (ns) of the newest published state
+        self._answered = True  # the newest published state has its command
         self._published_at = 0.0
         self._last_glove = None
-        self._counts = {"steps": 0, "timeouts": 0, "late_commands": 0, "rejected_commands": 0, "stale_commands": 0}
+        self._counts = {
+            "steps": 0,
+            "timeouts": 0,
+            "late_commands": 0,
+            "rejected_commands": 0,
+            "stale_commands": 0,
+            "overruns": 0,
+        }
+        self._reject_logged = {}  # kind of rejection -> steady time of its last log line
         self._running = False
+        self._first_state_due = None  # lockstep start: steady time after which to start anyway
         self._wall_start = None
+        self._rt_periods = 0  # realtime: control periods of sim time since the start
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._clock_timer = self.create_timer(0.1, self._publish_idle_clock, clock=steady)
-        self.create_timer(1.0, self._publish_diagnostics, clock=steady)
+        self.create_timer(
+            float(self.get_parameter("diagnostics_period_s").value), self._publish_diagnostics, clock=steady
+        )
         if self._mode == "lockstep":
             self.create_timer(min(0.01, self._timeout / 4), self._check_timeout, clock=steady)
         else:
@@ -147,11 +207,14 @@ class SimNode(Node):
         return measurement
 
     def _publish_idle_clock(self):
-        if not self._running:
+        if self._wall_start is None:
             self._publish_clock(int(round(self._sim.time_s * 1e9)))
 
+    def _controller_connected(self) -> bool:
+        return self._state_pub.get_subscription_count() > 0 and self._cmd_sub.get_publisher_count() > 0
+
     def _autostart_when_subscribed(self):
-        if self._state_pub.get_subscription_count() > 0 or self._mode == "realtime":
+        if self._mode == "realtime" or self._controller_connected():
             self._start_timer.cancel()
             self._start()
 
@@ -159,14 +222,21 @@ class SimNode(Node):
         if self._running:
             return False
         self._running = True
-        self._wall_start = time.monotonic()
-        self._clock_timer.cancel()
-        if self._mode == "lockstep":
-            self._publish_state(self._measurement)
+        if self._mode == "lockstep" and not self._controller_connected():
+            self._first_state_due = time.monotonic() + self._timeout  # _check_timeout begins
         else:
-            self._publish_state(self._measurement)
-            self._step_timer.reset()
+            self._begin()
         return True
+
+    def _begin(self) -> None:
+        """Publish the first state (and start the realtime timer)."""
+        self._first_state_due = None
+        self._clock_timer.cancel()
+        self._wall_start = time.monotonic()
+        self._rt_periods = 0
+        self._publish_state(self._measurement)
+        if self._mode == "realtime":
+            self._step_timer.reset()
 
     def _on_start(self, request, response):
         started = self._start()
@@ -193,9 +263,12 @@ class SimNode(Node):
         self._published_at = time.monotonic()
         self._publish_glove_state(force=False)
 
+    def _sim_ns(self) -> int:
+        return int(round(self._sim.time_s * 1e9))
+
     def _command_in_force(self) -> np.ndarray:
         """The stale-command policy: the last valid command, or zero once it is too old."""
-        if self._sim.time_s - self._last_valid_time > self._stale_limit + 1e-12:
+        if self._sim_ns() - self._last_valid_ns > self._stale_limit_ns:
             return np.zeros(3)
         return self._last_valid_command
 
@@ -214,43 +287,62 @@ class SimNode(Node):
         if effort is None:
             return
         ns = stamp_ns(msg.header.stamp)
-        if ns != self._awaiting_ns or self._answered:
+        if self._awaiting_ns is None:
+            fresh = False
+        elif self._mode == "lockstep":
+            fresh = ns == self._awaiting_ns and not self._answered
+        else:  # realtime: the newest valid command is in force, late or not
+            fresh = self._last_valid_ns < ns <= self._awaiting_ns and not self._answered
+        if not fresh:
             self._counts["stale_commands"] += 1
             return
         self._last_valid_command = effort
-        self._last_valid_time = self._sim.time_s
-        self._answered = True
-        if self._mode == "lockstep" and self._running:
+        self._last_valid_ns = ns
+        if ns == self._awaiting_ns:
+            self._answered = True
+        if self._mode == "lockstep":
             self._step(effort)
 
     def _parse_command(self, msg: JointCommand):
+        """The effort (N m, ACTUATED_JOINTS order) of a valid command; None (counted, logged) otherwise.
+
+        Validation only: nothing is latched in the simulator here (a valid command may still be
+        stale); the step passes the command in force explicitly.
+        """
         names = list(msg.name)
-        reason = ""
+        kind, reason, effort = "", "", None
         if sorted(names) != sorted(ACTUATED_JOINTS):
-            reason = f"joint names {names} are not {list(ACTUATED_JOINTS)}"
+            kind, reason = "names", f"joint names {names} are not {list(ACTUATED_JOINTS)}"
         elif len(msg.effort) != len(names):
-            reason = f"{len(msg.effort)} efforts for {len(names)} joints"
+            kind, reason = "length", f"{len(msg.effort)} efforts for {len(names)} joints"
         else:
             effort = np.array([msg.effort[names.index(j)] for j in ACTUATED_JOINTS], dtype=float)
-            if not np.all(np.isfinite(effort)):
-                reason = f"non-finite effort {effort.tolist()}"
+            # The simulator's own test (CommandError): a sum overflowing to inf is refused too.
+            if not (np.all(np.isfinite(effort)) and math.isfinite(float(effort.sum()))):
+                kind, reason = "non-finite", f"non-finite effort {effort.tolist()}"
         if reason:
             self._counts["rejected_commands"] += 1
-            self.get_logger().error(
+            self._log_rejection(
+                kind,
                 f"command rejected: {reason}; the previous command stays in force for at most {self._stale_limit} s",
-                throttle_duration_sec=1.0,
             )
-            return None
-        try:
-            self._sim.set_command(effort)  # the simulator's own validation
-        except CommandError as exc:
-            self._counts["rejected_commands"] += 1
-            self.get_logger().error(f"command rejected: {exc}", throttle_duration_sec=1.0)
             return None
         return effort
 
+    def _log_rejection(self, kind: str, text: str) -> None:
+        """Log the first rejection of each kind at once, then at most once per REJECT_LOG_PERIOD_S."""
+        now = time.monotonic()
+        last = self._reject_logged.get(kind)
+        if last is None or now - last >= REJECT_LOG_PERIOD_S:
+            self._reject_logged[kind] = now
+            self.get_logger().error(text)
+
     def _check_timeout(self):
-        if not self._running or self._answered:
+        if self._first_state_due is not None:
+            if self._controller_connected() or time.monotonic() >= self._first_state_due:
+                self._begin()
+            return
+        if not self._running or self._answered or self._wall_start is None:
             return
         if time.monotonic() - self._published_at > self._timeout:
             self._counts["timeouts"] += 1
@@ -262,9 +354,16 @@ class SimNode(Node):
             self._step(self._command_in_force())
 
     def _realtime_tick(self):
-        if not self._answered:
-            self._counts["late_commands"] += 1
-        self._step(self._command_in_force())
+        due = int((time.monotonic() - self._wall_start) / self._period) - self._rt_periods
+        if due > MAX_CATCH_UP_STEPS:  # the process stalled: skip the lost wall time
+            self._counts["overruns"] += due - MAX_CATCH_UP_STEPS
+            self._rt_periods += due - MAX_CATCH_UP_STEPS
+            due = MAX_CATCH_UP_STEPS
+        for _ in range(due):
+            if not self._answered:
+                self._counts["late_commands"] += 1
+            self._rt_periods += 1
+            self._step(self._command_in_force())
 
     # --- glove ------------------------------------------------------------------------------
     def _on_glove(self, msg: GloveCommand):
@@ -300,13 +399,19 @@ class SimNode(Node):
                 pose = np.array([request.position[names.index(j)] for j in ACTUATED_JOINTS], dtype=float)
             else:
                 pose = self._initial_pose
-            self._measurement = self._reset(pose, t0=self._sim.time_s)
+            # Running: the reset state is the next sample (t + T_s), so stamps strictly increase.
+            published = self._wall_start is not None
+            t0 = self._sim.time_s + (self._period if published else 0.0)
+            self._measurement = self._reset(pose, t0=t0)
         except (ValueError, IndexError, SimulatorError) as exc:
             response.success, response.message = False, f"reset refused: {exc}"
             return response
+        # At rest with zero torque; a command computed before the reset is stale from now on.
         self._last_valid_command = np.zeros(3)
+        self._last_valid_ns = self._sim_ns() - 1
         self._glove_schedule.clear()
-        if self._running:
+        if published:
+            self._rt_periods += 1  # realtime: the skipped period keeps sim time on the wall clock
             self._publish_state(self._measurement)
         response.success, response.message = True, f"reset to {np.round(pose, 4).tolist()} rad"
         return response
@@ -347,6 +452,7 @@ class SimNode(Node):
         values = {
             "mode": self._mode,
             "sim_time_s": f"{self._sim.time_s:.3f}",
+            "wall_time_s": f"{wall:.3f}",
             "real_time_factor": f"{self._sim.time_s / wall:.3f}" if wall > 0 else "0",
             "payload_kg": f"{float(self._sim.payload_kg[0]):.3f}",
             **{k: str(v) for k, v in self._counts.items()},

@@ -1,0 +1,572 @@
+"""Rigid-body dynamics of the simulated exoskeleton arm (ROS-free, numpy only).
+
+The plant of the Teng, Gull and Bai (2020) exoskeleton with the user's arm inside it:
+
+    M(q) ddq + C(q, dq) dq + g(q) = tau                                   (paper eq. 8)
+
+over the three actuated joints q = (theta1, theta3, theta4) = (shoulder_abduction,
+shoulder_flexion, elbow_flexion) in rad, joint 2 (shoulder rotation) fixed at pi/2
+(section II.A). Frames are the classic DH frames of Table I built by
+``exo_planning.kinematics.link_transforms``; gravity is the robot model's vector in
+frame 0 (0, -9.81, 0) m/s^2.
+
+Bodies (Table IV masses, centres of mass from robot.yaml):
+
+- link 3 (upper arm, shoulder -> elbow along x3): exoskeleton upper-arm bar and the
+  human upper arm;
+- link 4 (forearm, elbow -> grasp point along x4): exoskeleton forearm bar, the human
+  forearm and a point payload (the bottle) at the grasp point, the origin of frame 4;
+- links 1 and 2 carry no mass (Table IV gives none for the shoulder mechanism); the
+  optional per-joint armature (reflected rotor inertia, kg m^2) adds to diag(M).
+
+Each segment is a rod along its link's x axis with its centre of mass ``com_m`` from the
+proximal joint; about its centre of mass its inertia is m L^2 / 12 about both transverse
+axes and m r^2 about the axis (r = model.axial_radius_of_gyration_m).
+
+Sign convention (one for the whole package): ``gravity_torques(q)`` returns g(q) =
+dV/dq of eq. (8), the torque the MOTORS must supply to hold the arm still. The torque
+that gravity itself exerts on the joints is -g(q). This is the same sign as
+``exo_control.gravity.gravity_torque`` (motors' holding torque, eq. 23) and as MuJoCo's
+``qfrc_bias`` at zero velocity.
+
+Closed form. With theta2 = pi/2 the joint-3 and joint-4 axes (z2 = z3) are perpendicular
+to the joint-1 axis z0 and all three pass through the shoulder, so with
+e_r = (-sin theta1, cos theta1, 0) the elbow is L_u (sin theta3 e_r - cos theta3 z0) and
+the kinetic energy does not depend on theta1. With per-link constants
+
+    m4 = forearm-link mass (segments + payload), h_i = sum m c (first moment about the
+    proximal joint), A_i = sum m (c^2 + L^2/12) (transverse inertia about the proximal
+    joint), Ia_i = sum m r^2 (axial), K = L_u h4, Bu = A3 - Ia3 + m4 L_u^2, Bf = A4 - Ia4,
+
+the mass matrix is block diagonal (theta1 decouples from theta3, theta4):
+
+    M11 = Bu s3^2 + Bf s34^2 + 2 K s3 s34 + Ia3 + Ia4 + J1
+    M22 = A3 + m4 L_u^2 + A4 + 2 K c4 + J3,   M23 = A4 + K c4,   M33 = A4 + J4
+
+(s3 = sin theta3, s34 = sin(theta3 + theta4), c4 = cos theta4, J = armature). The
+Coriolis/centrifugal vector follows from the Christoffel symbols of M (only dM/dtheta3
+and dM/dtheta4 are non-zero), and g(q) = dV/dq with V = -m g . p_com summed over bodies.
+``jacobian_mass_matrix`` and ``jacobian_gravity_torques`` compute the same quantities the
+textbook way (COM Jacobians from ``link_transforms``) as an in-package reference; MuJoCo
+is the independent oracle (test_mujoco_crosscheck.py).
+
+Units: rad, rad/s, rad/s^2, m, kg, kg m^2, N m. Arrays over joints follow ACTUATED_JOINTS;
+a leading batch dimension B of trials is supported everywhere (parameters are (B,)).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+
+import numpy as np
+
+from exo_planning.kinematics import link_transforms
+from exo_planning.robot_model import RobotModel
+
+#: Segment order in PlantParameters arrays.
+SEGMENT_NAMES = ("exo_upper_arm", "exo_forearm", "human_upper_arm", "human_forearm")
+#: Which link carries each segment: 3 = upper arm (frame 3), 4 = forearm (frame 4).
+SEGMENT_LINK = (3, 4, 3, 4)
+_UPPER = np.array([0, 2])
+_FORE = np.array([1, 3])
+
+# Fast path of forward_dynamics. Every entry of M, of g and of the Christoffel form of
+# C dq is a per-trial linear combination of 20 monomials of degree <= 2 in
+# P = (s1, s3, s4, s34, c1, c3, c4, c34, 1) (s34 = sin(theta3 + theta4), ...). One np.sin
+# call gives P (cos x = sin(x + pi/2), 1 = sin(pi/2)), one gather-multiply the monomials
+# and one matmul against a per-trial coefficient table replaces ~80 small numpy operations.
+_P_W = np.array(
+    [
+        [1, 0, 0, 0, 1, 0, 0, 0, 0],
+        [0, 1, 0, 1, 0, 1, 0, 1, 0],
+        [0, 0, 1, 1, 0, 0, 1, 1, 0],
+    ],
+    dtype=float,
+)
+_P_OFFSET = np.array([0, 0, 0, 0, 1, 1, 1, 1, 1], dtype=float) * (np.pi / 2)
+_S1, _S3, _S4, _S34, _C1, _C3, _C4, _C34, _ONE = range(9)
+_MONOMIALS = (
+    (_ONE, _ONE),
+    (_S3, _S3),
+    (_S34, _S34),
+    (_S3, _S34),
+    (_C4, _ONE),
+    (_S3, _C3),
+    (_S34, _C34),
+    (_C3, _S34),
+    (_S3, _C34),
+    (_S4, _ONE),
+    (_S1, _S3),
+    (_C1, _S3),
+    (_S1, _S34),
+    (_C1, _S34),
+    (_C1, _C3),
+    (_S1, _C3),
+    (_C1, _C34),
+    (_S1, _C34),
+    (_S3, _ONE),
+    (_S34, _ONE),
+)
+_MONO_I = np.array([i for i, _ in _MONOMIALS])
+_MONO_J = np.array([j for _, j in _MONOMIALS])
+_MONO = {pair: n for n, pair in enumerate(_MONOMIALS)}
+# Velocity products the Coriolis/centrifugal torques are linear in: d1 d3, d1 d4, d3 d4, d4^2, d1^2, d3^2.
+_VEL_I = np.array([0, 0, 1, 2, 0, 1])
+_VEL_J = np.array([1, 2, 2, 2, 0, 1])
+# Table outputs: 0..3 M11, M22, M23, M33; 4..6 g; 7.. the (3, 6) matrix Phi with C dq = Phi v.
+_N_OUT = 7 + 18
+
+
+class DynamicsError(ValueError):
+    """Plant parameters or a state array are malformed; the message says which."""
+
+
+def check_model_structure(model: RobotModel) -> None:
+    """Raise DynamicsError unless the model has the Table I structure the closed form assumes.
+
+    Assumed: alpha = (-pi/2, pi/2, 0, 0), every d_i = 0, a = (0, 0, L_u, L_f), joint 2 fixed
+    at pi/2. A robot description that changes any of these needs a new derivation.
+    """
+    ok = (
+        np.allclose(model.dh_alpha_rad, [-np.pi / 2, np.pi / 2, 0.0, 0.0], atol=1e-12)
+        and np.allclose(model.dh_d_m, 0.0, atol=1e-12)
+        and tuple(model.dh_a_source[2:]) == ("upper_arm", "forearm")
+        and all(not isinstance(a, str) and abs(a) < 1e-12 for a in model.dh_a_source[:2])
+        and abs(model.shoulder_rotation_rad - np.pi / 2) < 1e-12
+    )
+    if not ok:
+        raise DynamicsError(
+            "the closed-form dynamics assume Table I (alpha = -pi/2, pi/2, 0, 0; d = 0; "
+            "a = 0, 0, L_u, L_f) with joint 2 fixed at pi/2; the robot description differs"
+        )
+
+
+@dataclass(frozen=True)
+class PlantParameters:
+    """Physical parameters of B simulated trials; every array has leading dimension B.
+
+    upper_arm_length_m (B,): L_u, shoulder to elbow (kinematic link 3), m.
+    forearm_length_m (B,): L_f, elbow to the grasp point (kinematic link 4), m.
+    segment_mass_kg (B, 4), segment_com_m (B, 4), segment_length_m (B, 4): per segment in
+        SEGMENT_NAMES order: mass kg, COM distance from its proximal joint m, rod length m
+        (used only for the m L^2/12 inertia).
+    axial_radius_m (B,): axial radius of gyration of every segment, m.
+    payload_kg (B,): point mass at the grasp point (frame 4 origin), kg.
+    armature_kg_m2 (B, 3): reflected actuator inertia added to diag(M), kg m^2.
+    gravity_m_s2 (3,): gravity in frame 0, m/s^2.
+    """
+
+    upper_arm_length_m: np.ndarray
+    forearm_length_m: np.ndarray
+    segment_mass_kg: np.ndarray
+    segment_com_m: np.ndarray
+    segment_length_m: np.ndarray
+    axial_radius_m: np.ndarray
+    payload_kg: np.ndarray
+    armature_kg_m2: np.ndarray
+    gravity_m_s2: np.ndarray
+
+    def __post_init__(self):
+        b = np.asarray(self.upper_arm_length_m).shape
+        if len(b) != 1:
+            raise DynamicsError(f"upper_arm_length_m must have shape (B,), got {b}")
+        expect = {
+            "upper_arm_length_m": b,
+            "forearm_length_m": b,
+            "segment_mass_kg": b + (4,),
+            "segment_com_m": b + (4,),
+            "segment_length_m": b + (4,),
+            "axial_radius_m": b,
+            "payload_kg": b,
+            "armature_kg_m2": b + (3,),
+            "gravity_m_s2": (3,),
+        }
+        for f in fields(self):
+            value = np.array(getattr(self, f.name), dtype=float)
+            if value.shape != expect[f.name]:
+                raise DynamicsError(f"{f.name}: expected shape {expect[f.name]}, got {value.shape}")
+            if not np.all(np.isfinite(value)):
+                raise DynamicsError(f"{f.name}: contains NaN or inf")
+            if f.name != "gravity_m_s2" and np.any(value < 0.0):
+                raise DynamicsError(f"{f.name}: must be non-negative")
+            value.setflags(write=False)
+            object.__setattr__(self, f.name, value)
+        if np.any(self.upper_arm_length_m <= 0.0) or np.any(self.forearm_length_m <= 0.0):
+            raise DynamicsError("link lengths must be positive")
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.upper_arm_length_m.shape[0])
+
+    @classmethod
+    def from_model(cls, model: RobotModel, batch_size: int = 1, payload_kg=0.0, armature_kg_m2=0.0) -> PlantParameters:
+        """The nominal plant of the robot model (Table IV), repeated for B trials."""
+        check_model_structure(model)
+        if int(batch_size) < 1:
+            raise DynamicsError(f"batch_size must be >= 1, got {batch_size}")
+        n = int(batch_size)
+        segs = (model.exo_upper_arm, model.exo_forearm, model.human_upper_arm, model.human_forearm)
+        lu, lf = model.link_lengths
+
+        def rows(values):
+            return np.tile(np.asarray(values, dtype=float), (n, 1))
+
+        return cls(
+            upper_arm_length_m=np.full(n, lu),
+            forearm_length_m=np.full(n, lf),
+            segment_mass_kg=rows([s.mass_kg for s in segs]),
+            segment_com_m=rows([s.com_m for s in segs]),
+            segment_length_m=rows([s.length_m for s in segs]),
+            axial_radius_m=np.full(n, model.axial_radius_of_gyration_m),
+            payload_kg=np.broadcast_to(np.asarray(payload_kg, dtype=float), (n,)).copy(),
+            armature_kg_m2=np.broadcast_to(np.asarray(armature_kg_m2, dtype=float), (n, 3)).copy(),
+            gravity_m_s2=np.asarray(model.gravity_m_s2, dtype=float),
+        )
+
+    def replace(self, **changes) -> PlantParameters:
+        """A copy with some fields replaced (validated again)."""
+        return replace(self, **changes)
+
+    def trial(self, index: int) -> PlantParameters:
+        """The parameters of one trial as a batch of one."""
+        kw = {f.name: getattr(self, f.name)[index : index + 1] for f in fields(self) if f.name != "gravity_m_s2"}
+        return PlantParameters(gravity_m_s2=self.gravity_m_s2, **kw)
+
+
+def _check_state(name: str, value, batch: int) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim < 1 or arr.shape[-1] != 3:
+        raise DynamicsError(f"{name}: expected shape (B, 3), got {arr.shape}")
+    if arr.ndim >= 2 and arr.shape[-2] not in (1, batch) and batch != 1:
+        raise DynamicsError(f"{name}: batch dimension {arr.shape[-2]} does not match the {batch} trials")
+    return arr
+
+
+class ArmDynamics:
+    """Closed-form M(q), C(q, dq) dq, g(q) and forward dynamics for B trials.
+
+    ``q``, ``dq``, ``tau`` are (B, 3) arrays (rad, rad/s, N m) in ACTUATED_JOINTS order; a
+    batch of one also broadcasts against any q of shape (..., 3). The payload mass can be
+    changed between calls with ``set_payload_kg`` (the bottle is grasped, drunk from and
+    released during a trial).
+    """
+
+    def __init__(self, params: PlantParameters):
+        self.params = params
+        p = params
+        m, c, length = p.segment_mass_kg, p.segment_com_m, p.segment_length_m
+        r2 = p.axial_radius_m[:, None] ** 2
+        first = m * c
+        transverse = m * (c * c + length * length / 12.0)  # about the proximal joint
+        axial = m * r2
+        self._lu = p.upper_arm_length_m.copy()
+        self._lf = p.forearm_length_m.copy()
+        self._m3 = m[:, _UPPER].sum(axis=1)
+        self._h3 = first[:, _UPPER].sum(axis=1)
+        self._a3 = transverse[:, _UPPER].sum(axis=1)
+        self._ia3 = axial[:, _UPPER].sum(axis=1)
+        self._m4_bare = m[:, _FORE].sum(axis=1)
+        self._h4_bare = first[:, _FORE].sum(axis=1)
+        self._a4_bare = transverse[:, _FORE].sum(axis=1)
+        self._ia4 = axial[:, _FORE].sum(axis=1)
+        self._arm = p.armature_kg_m2.copy()
+        g = p.gravity_m_s2
+        self._gx, self._gy, self._gz = float(g[0]), float(g[1]), float(g[2])
+        self.set_payload_kg(p.payload_kg)
+
+    @property
+    def batch_size(self) -> int:
+        return self.params.batch_size
+
+    @property
+    def payload_kg(self) -> np.ndarray:
+        """Current payload at the grasp point per trial, kg (B,)."""
+        return self._payload.copy()
+
+    def set_payload_kg(self, payload_kg) -> None:
+        """Set the point mass at the grasp point (scalar or (B,)), kg; recomputes constants."""
+        mp = np.broadcast_to(np.asarray(payload_kg, dtype=float), self._lu.shape)
+        if not np.all(np.isfinite(mp)) or np.any(mp < 0.0):
+            raise DynamicsError(f"payload_kg must be finite and >= 0, got {payload_kg!r}")
+        self._payload = mp.copy()
+        self._const_cache = None  # the readable closed form's constants, computed on demand
+        if not hasattr(self, "_coef0"):
+            # Every constant is affine in the payload mass, so is the feature table.
+            self._coef0 = self._feature_table(self._constants(np.zeros_like(mp)))
+            self._coef1 = self._feature_table(self._constants(np.ones_like(mp))) - self._coef0
+        self._coef = self._coef0 + mp[:, None, None] * self._coef1
+
+    @property
+    def _c(self) -> dict:
+        if self._const_cache is None:
+            self._const_cache = self._constants(self._payload)
+        return self._const_cache
+
+    def _constants(self, mp) -> dict:
+        """Per-trial constants of the closed form (module docstring) for payload mp, (B,) each."""
+        lu, lf = self._lu, self._lf
+        m4 = self._m4_bare + mp
+        h4 = self._h4_bare + mp * lf
+        a4 = self._a4_bare + mp * lf * lf
+        return {
+            "k": lu * h4,
+            "bu": self._a3 - self._ia3 + m4 * lu * lu,
+            "bf": a4 - self._ia4,
+            "i0": self._ia3 + self._ia4 + self._arm[:, 0],
+            "m22c": self._a3 + m4 * lu * lu + a4 + self._arm[:, 1],
+            "a4": a4,
+            "m33c": a4 + self._arm[:, 2],
+            "p3": self._h3 + m4 * lu,  # first moment about the shoulder along x3
+            "p4": h4,  # first moment about the elbow along x4
+        }
+
+    def _feature_table(self, k: dict) -> np.ndarray:
+        """Coefficients (B, 20, 25) of M, g and Phi on the monomials _MONOMIALS of P."""
+        bu, bf, kk, p3, p4 = k["bu"], k["bf"], k["k"], k["p3"], k["p4"]
+        gx, gy, gz = self._gx, self._gy, self._gz
+        t = np.zeros((bu.shape[0], len(_MONOMIALS), _N_OUT))
+
+        def put(out: int, terms: dict, scale: float = 1.0) -> None:
+            for pair, value in terms.items():
+                t[:, _MONO[pair], out] += scale * value
+
+        one = (_ONE, _ONE)
+        # M11 = Bu s3^2 + Bf s34^2 + 2K s3 s34 + I0; M22 = m22c + 2K c4; M23 = A4 + K c4; M33
+        put(0, {(_S3, _S3): bu, (_S34, _S34): bf, (_S3, _S34): 2.0 * kk, one: k["i0"]})
+        put(1, {one: k["m22c"], (_C4, _ONE): 2.0 * kk})
+        put(2, {one: k["a4"], (_C4, _ONE): kk})
+        put(3, {one: k["m33c"]})
+        # g1 = (P3 s3 + P4 s34)(gx c1 + gy s1)
+        put(4, {(_C1, _S3): gx * p3, (_S1, _S3): gy * p3, (_C1, _S34): gx * p4, (_S1, _S34): gy * p4})
+        # g3 = -P4 (c34 ge + s34 gz), g2 = -P3 (c3 ge + s3 gz) + g3, with ge = gy c1 - gx s1
+        fore = {(_C1, _C34): -gy * p4, (_S1, _C34): gx * p4, (_S34, _ONE): -gz * p4}
+        put(5, {(_C1, _C3): -gy * p3, (_S1, _C3): gx * p3, (_S3, _ONE): -gz * p3})
+        put(5, fore)
+        put(6, fore)
+        # dM11/dt3 = 2 Bu s3 c3 + 2 Bf s34 c34 + 2K (c3 s34 + s3 c34); dM11/dt4 = 2 Bf s34 c34 + 2K s3 c34
+        dm3 = {(_S3, _C3): 2.0 * bu, (_S34, _C34): 2.0 * bf, (_C3, _S34): 2.0 * kk, (_S3, _C34): 2.0 * kk}
+        dm4 = {(_S34, _C34): 2.0 * bf, (_S3, _C34): 2.0 * kk}
+        e = {(_S4, _ONE): kk}  # E = K s4
+
+        def phi(row: int, vel: int) -> int:
+            return 7 + 6 * row + vel
+
+        put(phi(0, 0), dm3)  # b1 = dM11_3 d1 d3 + dM11_4 d1 d4
+        put(phi(0, 1), dm4)
+        put(phi(1, 2), e, -2.0)  # b2 = -2E d3 d4 - E d4^2 - dM11_3 d1^2 / 2
+        put(phi(1, 3), e, -1.0)
+        put(phi(1, 4), dm3, -0.5)
+        put(phi(2, 5), e)  # b3 = E d3^2 - dM11_4 d1^2 / 2
+        put(phi(2, 4), dm4, -0.5)
+        return t
+
+    # -- trigonometry shared by every term --------------------------------------------
+    @staticmethod
+    def _trig(q):
+        q = np.asarray(q, dtype=float)
+        t3, t4 = q[..., 1], q[..., 2]
+        ang = np.stack((q[..., 0], t3, t4, t3 + t4))
+        s, c = np.sin(ang), np.cos(ang)
+        return s, c
+
+    def _mass_terms(self, s, c):
+        s3, s34 = s[1], s[3]
+        c4 = c[2]
+        k = self._c
+        m11 = k["bu"] * s3 * s3 + k["bf"] * s34 * s34 + 2.0 * k["k"] * s3 * s34 + k["i0"]
+        kc4 = k["k"] * c4
+        m22 = k["m22c"] + 2.0 * kc4
+        m23 = k["a4"] + kc4
+        m33 = np.broadcast_to(k["m33c"], m22.shape)
+        return m11, m22, m23, m33
+
+    def _bias_terms(self, s, c, dq):
+        s3, s4, s34 = s[1], s[2], s[3]
+        c3, c34 = c[1], c[3]
+        d1, d3, d4 = dq[..., 0], dq[..., 1], dq[..., 2]
+        k, bu, bf = self._c["k"], self._c["bu"], self._c["bf"]
+        bf_sc = bf * s34 * c34
+        # dM11/dtheta3 and dM11/dtheta4 (M11 is the only theta3-dependent entry).
+        dm11_3 = 2.0 * (bu * s3 * c3 + bf_sc + k * (c3 * s34 + s3 * c34))
+        dm11_4 = 2.0 * (bf_sc + k * s3 * c34)
+        e = k * s4  # -dM23/dtheta4 = -0.5 dM22/dtheta4
+        d1sq = d1 * d1
+        b1 = (dm11_3 * d3 + dm11_4 * d4) * d1
+        b2 = -e * (2.0 * d3 + d4) * d4 - 0.5 * dm11_3 * d1sq
+        b3 = e * d3 * d3 - 0.5 * dm11_4 * d1sq
+        return b1, b2, b3
+
+    def _gravity_terms(self, s, c):
+        s1, s3, s34 = s[0], s[1], s[3]
+        c1, c3, c34 = c[0], c[1], c[3]
+        gx, gy, gz = self._gx, self._gy, self._gz
+        ge = gy * c1 - gx * s1  # g . e_r
+        dge = -gx * c1 - gy * s1  # d(g . e_r)/dtheta1
+        p3, p4 = self._c["p3"], self._c["p4"]
+        fore = p4 * (c34 * ge + s34 * gz)
+        g1 = -(p3 * s3 + p4 * s34) * dge
+        g2 = -p3 * (c3 * ge + s3 * gz) - fore
+        g3 = -fore
+        return g1, g2, g3
+
+    # -- public API ---------------------------------------------------------------------
+    def mass_matrix(self, q) -> np.ndarray:
+        """M(q) of eq. (8), kg m^2: (B, 3, 3), symmetric positive definite."""
+        q = _check_state("q", q, self.batch_size)
+        s, c = self._trig(q)
+        m11, m22, m23, m33 = self._mass_terms(s, c)
+        out = np.zeros(m22.shape + (3, 3))
+        out[..., 0, 0] = m11
+        out[..., 1, 1] = m22
+        out[..., 1, 2] = m23
+        out[..., 2, 1] = m23
+        out[..., 2, 2] = m33
+        return out
+
+    def bias_torques(self, q, dq) -> np.ndarray:
+        """C(q, dq) dq of eq. (8): Coriolis and centrifugal torques, N m (B, 3)."""
+        q = _check_state("q", q, self.batch_size)
+        dq = _check_state("dq", dq, self.batch_size)
+        s, c = self._trig(q)
+        return np.stack(np.broadcast_arrays(*self._bias_terms(s, c, dq)), axis=-1)
+
+    def gravity_torques(self, q) -> np.ndarray:
+        """g(q) = dV/dq of eq. (8), N m (B, 3): the torque the MOTORS must supply to hold q.
+
+        The torque gravity itself exerts on the joints is the negative of this.
+        """
+        q = _check_state("q", q, self.batch_size)
+        s, c = self._trig(q)
+        return np.stack(np.broadcast_arrays(*self._gravity_terms(s, c)), axis=-1)
+
+    def forward_dynamics(self, q, dq, tau) -> np.ndarray:
+        """ddq = M(q)^-1 (tau - C(q, dq) dq - g(q)), rad/s^2 (B, 3).
+
+        tau (B, 3) N m is every generalised force on the joints other than gravity and
+        inertia: motor torque, friction, disturbances. Fast path (the simulator calls it
+        several times per control step): one feature matmul (see _MONOMIALS), no validation
+        beyond numpy broadcasting (the simulator validates its inputs once).
+        """
+        q = np.asarray(q, dtype=float)
+        dq = np.asarray(dq, dtype=float)
+        p = np.sin(q @ _P_W + _P_OFFSET)
+        feat = p[..., _MONO_I] * p[..., _MONO_J]
+        out = np.matmul(feat[..., None, :], self._coef)[..., 0, :]
+        vel = dq[..., _VEL_I] * dq[..., _VEL_J]
+        bias = np.matmul(out[..., 7:].reshape(out.shape[:-1] + (3, 6)), vel[..., None])[..., 0]
+        rhs = tau - out[..., 4:7] - bias
+        m11, m22, m23, m33 = out[..., 0], out[..., 1], out[..., 2], out[..., 3]
+        r2, r3 = rhs[..., 1], rhs[..., 2]
+        inv_det = 1.0 / (m22 * m33 - m23 * m23)
+        ddq = np.empty_like(rhs)
+        ddq[..., 0] = rhs[..., 0] / m11
+        ddq[..., 1] = (m33 * r2 - m23 * r3) * inv_det
+        ddq[..., 2] = (m22 * r3 - m23 * r2) * inv_det
+        return ddq
+
+    def inverse_dynamics(self, q, dq, ddq) -> np.ndarray:
+        """tau = M ddq + C dq + g, N m (B, 3)."""
+        s, c = self._trig(q)
+        m11, m22, m23, m33 = self._mass_terms(s, c)
+        b1, b2, b3 = self._bias_terms(s, c, dq)
+        g1, g2, g3 = self._gravity_terms(s, c)
+        ddq = np.asarray(ddq, dtype=float)
+        a1, a2, a3 = ddq[..., 0], ddq[..., 1], ddq[..., 2]
+        return np.stack(
+            np.broadcast_arrays(m11 * a1 + b1 + g1, m22 * a2 + m23 * a3 + b2 + g2, m23 * a2 + m33 * a3 + b3 + g3),
+            axis=-1,
+        )
+
+    def kinetic_energy(self, q, dq) -> np.ndarray:
+        """0.5 dq^T M dq, J (B,)."""
+        dq = np.asarray(dq, dtype=float)
+        m = self.mass_matrix(q)
+        return 0.5 * np.einsum("...i,...ij,...j->...", dq, m, dq)
+
+    def potential_energy(self, q) -> np.ndarray:
+        """V(q) = -sum m g . p_com, J (B,), zero with every COM at the shoulder height."""
+        s, c = self._trig(q)
+        s1, s3, s34 = s[0], s[1], s[3]
+        c1, c3, c34 = c[0], c[1], c[3]
+        ge = self._gy * c1 - self._gx * s1
+        return -self._c["p3"] * (s3 * ge - c3 * self._gz) - self._c["p4"] * (s34 * ge - c34 * self._gz)
+
+    def energy(self, q, dq) -> np.ndarray:
+        """Total mechanical energy KE + PE, J (B,)."""
+        return self.kinetic_energy(q, dq) + self.potential_energy(q)
+
+    def hand_position(self, q) -> np.ndarray:
+        """Grasp point (frame 4 origin) in frame 0, m (B, 3): L_u x3 + L_f x4."""
+        s, c = self._trig(q)
+        s1, s3, s34 = s[0], s[1], s[3]
+        c1, c3, c34 = c[0], c[1], c[3]
+        lu, lf = self._lu, self._lf
+        rho = lu * s3 + lf * s34
+        return np.stack(np.broadcast_arrays(-s1 * rho, c1 * rho, -(lu * c3 + lf * c34)), axis=-1)
+
+    # -- textbook reference from link_transforms (slow, for tests and analysis) -----------
+    def _bodies(self, q):
+        """(mass, COM position, rotation, body inertia diag, link) of every body, frame 0."""
+        p = self.params
+        q = np.asarray(q, dtype=float)
+        q4 = np.concatenate([q[..., :1], np.full(q.shape[:-1] + (1,), np.pi / 2), q[..., 1:]], axis=-1)
+        t = link_transforms(q4, (p.upper_arm_length_m, p.forearm_length_m))
+        out = []
+        for i in range(4):
+            link = SEGMENT_LINK[i]
+            frame = t[..., link - 1, :, :]
+            length_to_origin = p.upper_arm_length_m if link == 3 else p.forearm_length_m
+            local = np.stack(
+                np.broadcast_arrays(p.segment_com_m[:, i] - length_to_origin, 0.0, 0.0, 1.0), axis=-1
+            )  # COM in the link frame, whose origin is the distal joint
+            pos = np.einsum("...ij,...j->...i", frame, local)[..., :3]
+            m = p.segment_mass_kg[:, i]
+            inertia = np.stack(
+                [
+                    m * p.axial_radius_m**2,
+                    m * p.segment_length_m[:, i] ** 2 / 12.0,
+                    m * p.segment_length_m[:, i] ** 2 / 12.0,
+                ],
+                axis=-1,
+            )
+            out.append((m, pos, frame[..., :3, :3], inertia, link))
+        frame4 = t[..., 3, :, :]
+        out.append((self._payload, frame4[..., :3, 3], frame4[..., :3, :3], np.zeros(self._payload.shape + (3,)), 4))
+        return t, out
+
+    def _jacobians(self, q):
+        t, bodies = self._bodies(q)
+        axes = [t[..., 0, :3, 2] * 0.0 + np.array([0.0, 0.0, 1.0]), t[..., 1, :3, 2], t[..., 2, :3, 2]]
+        origins = [np.zeros_like(t[..., 0, :3, 3]), t[..., 1, :3, 3], t[..., 2, :3, 3]]
+        result = []
+        for m, pos, rot, inertia, link in bodies:
+            jv, jw = [], []
+            for j in range(3):
+                moves = j < 2 or link == 4  # the elbow joint does not move the upper arm
+                z = axes[j] if moves else np.zeros_like(axes[j])
+                jv.append(np.cross(z, pos - origins[j]))
+                jw.append(z)
+            result.append((m, pos, rot, inertia, np.stack(jv, axis=-1), np.stack(jw, axis=-1)))
+        return result
+
+    def jacobian_mass_matrix(self, q) -> np.ndarray:
+        """Reference M(q) = sum m Jv^T Jv + Jw^T R I R^T Jw + diag(armature) (B, 3, 3)."""
+        total = 0.0
+        for m, _pos, rot, inertia, jv, jw in self._jacobians(q):
+            i_world = np.einsum("...ij,...j,...kj->...ik", rot, inertia, rot)
+            total = total + m[..., None, None] * np.einsum("...ki,...kj->...ij", jv, jv)
+            total = total + np.einsum("...ki,...kl,...lj->...ij", jw, i_world, jw)
+        return total + np.einsum("...i,ij->...ij", self._arm, np.eye(3))
+
+    def jacobian_gravity_torques(self, q) -> np.ndarray:
+        """Reference g(q) = -sum m Jv^T g (motors' holding torque), N m (B, 3)."""
+        g = self.params.gravity_m_s2
+        total = 0.0
+        for m, _pos, _rot, _inertia, jv, _jw in self._jacobians(q):
+            total = total - m[..., None] * np.einsum("...ki,k->...i", jv, g)
+        return total
+
+    def com_positions(self, q) -> np.ndarray:
+        """COM of every body in frame 0 (SEGMENT_NAMES then payload), m (B, 5, 3)."""
+        _t, bodies = self._bodies(q)
+        return np.stack(np.broadcast_arrays(*(body[1] for body in bodies)), axis=-2)
