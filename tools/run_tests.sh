@@ -10,7 +10,12 @@ echo "== ruff (lint + format check)"
 ruff check src test tools bench
 ruff format --check src test tools bench
 
-echo "== pytest"
+if [ -f firmware/Makefile ]; then
+  echo "== firmware (host tests against the shared vectors, Cortex-M3 cross-build)"
+  make -C firmware test cross
+fi
+
+echo "== pytest (last, so that its summary is the closing line)"
 status=0
 python -m pytest -p no:cacheprovider --timeout=600 "$@" || status=$?
 if [ "$status" -eq 5 ]; then
@@ -19,7 +24,3 @@ if [ "$status" -eq 5 ]; then
 fi
 [ "$status" -eq 0 ] || exit "$status"
 
-if [ -f firmware/Makefile ]; then
-  echo "== firmware (host tests against the shared vectors, Cortex-M3 cross-build)"
-  make -C firmware test cross
-fi

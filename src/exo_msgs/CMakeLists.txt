@@ -14,6 +14,10 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/TaskStatus.msg"
   "srv/SetControlMode.srv"
   "srv/StartTask.srv"
+  "srv/ResetSim.srv"
+  "srv/SetPayload.srv"
+  "srv/InjectDisturbance.srv"
+  "srv/CapturePose.srv"
   "action/ExecuteTask.action"
   DEPENDENCIES std_msgs action_msgs
 )
