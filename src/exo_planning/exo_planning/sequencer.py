@@ -1,4 +1,4 @@
-"""Task sequencing logic, ROS-free: what the sequencer sends when, and the task's score.
+"""Task sequencing logic, ROS-free: what the sequencer sends when, the smooth stop, the score.
 
 A `TaskRun` is one execution of a loaded Task that started at absolute time t0 (the moment
 the goal was accepted, in the clock the system runs on: sim time in simulation). The node
@@ -8,30 +8,75 @@ calls `due(now)` from a timer and sends what it returns:
   t0 + phase.start_s, sent `lookahead_s` before that time, so that it has arrived when it
   starts however late the message is (the controller samples it by stamp, and a lockstep
   run is reproducible bit for bit);
-- every glove event at its phase time, stamped with that time (the device times the
-  glove from the stamp).
+- every glove event stamped with its phase time and sent `lookahead_s` ahead as well: the
+  simulator (and the serial bridge) switch the glove at the stamp, so a lockstep run
+  switches it at the same control step every time, whatever the message latency.
 
-If the arm is not at the task's initial pose when the task starts, an approach segment
-(minimum-jerk from the measured pose to the initial pose over the first hold, at most
-`approach_s`) is sent first, so the first reference never jumps.
+Approach. If the arm (the controller's reference) is not at the task's initial pose when
+the task starts, an approach segment (minimum-jerk from that pose to the initial pose) is
+sent first, stamped t0, lasting the first hold phase (at most `approach_s`), so the first
+move starts from where the arm is and the reference never jumps. A task that does not
+start with a hold, or an approach faster than `max_approach_speed_rad_s` (1.875 |dq| / T),
+is refused with SequencerError: the task's own timing cannot be kept otherwise.
 
-`stop_segment` gives the smooth stop of a cancel: from the reference's current position,
-velocity and acceleration to rest in `stop_s`, ending where a constant deceleration would.
+Smooth stop (a cancel): `TaskRun.stop` forgets everything not sent and returns
+`stop_segment` from the controller's reference (its latest ControllerState carried forward
+to now along the plan) with its velocity and acceleration, to rest in `stop_s`, ending
+where a constant deceleration would; the node sends it with stamp 0 ("start now") and the
+controller then holds its end pose. The controller switches to it one message hop later,
+so the reference steps by (reference speed x hop latency).
+
+Score: `add_error_sample` accumulates the controller's tracking error e = q_d - q of every
+ControllerState stamped inside [t0, t0 + duration]; `rmse()` is the per-joint root mean
+square over those samples (Table III's measure).
+
+Task lookup: `find_task(name, user_task_dir)` prefers a user's copy
+(<user_task_dir>/<name>.yaml, where teach mode writes) over the shipped task.
 
 Units: s, rad, rad/s, rad/s^2.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
-from .tasks import Task
-from .trajectory import JointTrajectorySpline, min_jerk_segment
+from .robot_model import ACTUATED_JOINTS
+from .tasks import Task, TaskError, list_tasks, task_path
+from .trajectory import JointTrajectorySpline, min_jerk_peak_speed, min_jerk_segment
 
 #: Below this distance (rad, max over joints) the arm counts as at the initial pose.
 APPROACH_TOLERANCE_RAD = 1e-3
+#: Where teach mode writes per-user task copies and the sequencer looks first.
+DEFAULT_USER_TASK_DIR = "~/.exo/tasks"
+#: Longest extrapolation of a controller reference to "now" in a stop, s (older = stale).
+MAX_REFERENCE_AGE_S = 0.1
+#: The plan's acceleration is used in a stop only when the controller's reference is this
+#: close (rad, max over joints) to the plan: otherwise the controller follows something else.
+PLAN_AGREEMENT_RAD = 1e-2
+
+
+class SequencerError(ValueError):
+    """A task run cannot be made or fed as asked (bad time, shape, infeasible approach)."""
+
+
+def _finite(value, name: str, shape=None) -> np.ndarray:
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise SequencerError(f"{name} must be numeric, got {value!r}") from None
+    if shape is not None and arr.shape != shape:
+        raise SequencerError(f"{name} must have shape {shape}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise SequencerError(f"{name} must be finite, got {value!r}")
+    return arr
+
+
+def _time(value, name: str) -> float:
+    return float(_finite(value, name, ()))
 
 
 @dataclass
@@ -44,51 +89,108 @@ class Outgoing:
     trajectory: JointTrajectorySpline | None = None
     glove: str | None = None
 
+    @property
+    def send_time_offset(self) -> float:
+        """How much earlier than the stamp it is sent, in units of the lookahead (both kinds: 1)."""
+        return 1.0
+
 
 @dataclass
 class TaskRun:
+    """One execution of ``task`` from absolute time ``t0`` (s).
+
+    lookahead_s: how early a trajectory segment is sent before its stamp (s, >= 0).
+    measured_start: the controller's reference (rad, (3,)) at t0, or None (assume the arm is
+    at the initial pose). approach_s: longest approach (s). max_approach_speed_rad_s: (3,)
+    peak speed allowed in the approach, or None (no check). Raises SequencerError.
+    """
+
     task: Task
     t0: float
     lookahead_s: float = 0.5
     measured_start: np.ndarray | None = None
     approach_s: float = 5.0
-    _queue: list = field(default_factory=list, init=False)
-    _sq_error: np.ndarray = field(default=None, init=False)
+    max_approach_speed_rad_s: np.ndarray | None = None
+    _queue: list = field(default_factory=list, init=False, repr=False)
+    _plan: list = field(default_factory=list, init=False, repr=False)
+    _sq_error: np.ndarray = field(default=None, init=False, repr=False)
+    _max_error: np.ndarray = field(default=None, init=False, repr=False)
     _samples: int = field(default=0, init=False)
-    _max_error: np.ndarray = field(default=None, init=False)
 
     def __post_init__(self):
+        self.t0 = _time(self.t0, "t0")
+        self.lookahead_s = _time(self.lookahead_s, "lookahead_s")
+        if self.lookahead_s < 0.0:
+            raise SequencerError(f"lookahead_s must be >= 0, got {self.lookahead_s}")
+        self.approach_s = _time(self.approach_s, "approach_s")
+        if self.approach_s <= 0.0:
+            raise SequencerError(f"approach_s must be positive, got {self.approach_s}")
         n = self.task.initial_pose.size
         self._sq_error = np.zeros(n)
         self._max_error = np.zeros(n)
         queue = []
         start = self.task.initial_pose
+        self._start_pose = start
         if self.measured_start is not None:
-            measured = np.asarray(self.measured_start, dtype=float)
-            if np.max(np.abs(measured - start)) > APPROACH_TOLERANCE_RAD:
-                first = self.task.phases[0]
-                duration = min(self.approach_s, first.duration_s) if first.kind == "hold" else self.approach_s
-                queue.append(
-                    Outgoing("trajectory", self.t0, "approach", min_jerk_segment(measured, start, self.t0, duration))
-                )
+            measured = _finite(self.measured_start, "measured_start", (n,))
+            self.measured_start = measured
+            approach = self._approach(measured, start)
+            if approach is not None:
+                queue.append(Outgoing("trajectory", self.t0, "approach", trajectory=approach))
+                self._start_pose = measured
         for phase, spline in self.task.segments(start_time_s=self.t0):
-            queue.append(Outgoing("trajectory", self.t0 + phase.start_s, phase.name, trajectory=spline))
+            segment = stamped_at_first_point(spline)
+            queue.append(Outgoing("trajectory", segment.start_time_s, phase.name, trajectory=segment))
         for event in self.task.glove_events:
             queue.append(Outgoing("glove", self.t0 + event.time_s, event.phase, glove=event.command))
-        # Send order: by the time each is due (trajectories early by the lookahead).
-        queue.sort(key=lambda o: (self._send_time(o), o.kind))
+        # Send order: by the time each is due (trajectories early by the lookahead), stable.
+        queue.sort(key=lambda o: (self._send_time(o), o.stamp_s, o.kind))
         self._queue = queue
+        self._plan = sorted((o for o in queue if o.kind == "trajectory"), key=lambda o: o.stamp_s)
+
+    def _approach(self, measured: np.ndarray, start: np.ndarray) -> JointTrajectorySpline | None:
+        distance = np.abs(measured - start)
+        if np.max(distance) <= APPROACH_TOLERANCE_RAD:
+            return None
+        worst = int(np.argmax(distance))
+        first = self.task.phases[0]
+        where = f"{ACTUATED_JOINTS[worst]} is {distance[worst]:.3f} rad from the initial pose {self.task.initial_pose_name!r}"
+        if first.kind != "hold":
+            raise SequencerError(
+                f"the arm is not at the start of task {self.task.name!r} ({where}) and the task begins with a "
+                f"{first.kind} step, which leaves no time to approach it: move the arm there first"
+            )
+        duration = min(self.approach_s, first.duration_s)
+        if self.max_approach_speed_rad_s is not None:
+            limit = _finite(self.max_approach_speed_rad_s, "max_approach_speed_rad_s", measured.shape)
+            speed = min_jerk_peak_speed(measured, start, duration)
+            over = np.nonzero(speed > limit)[0]
+            if over.size:
+                j = int(over[0])
+                raise SequencerError(
+                    f"the arm is too far from the start of task {self.task.name!r} ({where}): an approach in "
+                    f"{duration:.2f} s (the first hold) would move {ACTUATED_JOINTS[j]} at {speed[j]:.2f} rad/s, "
+                    f"above {limit[j]:.2f} rad/s; move the arm to the initial pose first or use a larger time_scale"
+                )
+        return min_jerk_segment(measured, start, self.t0, duration)
 
     def _send_time(self, item: Outgoing) -> float:
-        return item.stamp_s - (self.lookahead_s if item.kind == "trajectory" else 0.0)
+        return item.stamp_s - self.lookahead_s * item.send_time_offset
 
+    # --- timeline -------------------------------------------------------------------------
     @property
     def end_time(self) -> float:
         """Absolute time at which the task ends, s."""
         return self.t0 + self.task.duration_s
 
+    @property
+    def approach(self) -> bool:
+        """True when the run starts with an approach segment."""
+        return bool(self._plan) and self._plan[0].phase == "approach"
+
     def due(self, now: float) -> list:
         """Messages whose send time has come (each returned once), in send order."""
+        now = _time(now, "now")
         out = []
         while self._queue and self._send_time(self._queue[0]) <= now:
             out.append(self._queue.pop(0))
@@ -96,13 +198,16 @@ class TaskRun:
 
     @property
     def pending(self) -> int:
+        """How many messages are still to be sent."""
         return len(self._queue)
 
     def elapsed(self, now: float) -> float:
-        return max(0.0, now - self.t0)
+        """Task time at absolute time now (s, >= 0)."""
+        return max(0.0, _time(now, "now") - self.t0)
 
     def finished(self, now: float) -> bool:
-        return now >= self.end_time and not self._queue
+        """True once the task's end time has passed and everything was sent."""
+        return _time(now, "now") >= self.end_time and not self._queue
 
     def phase(self, now: float):
         """(phase name, phase index) at absolute time now."""
@@ -110,42 +215,175 @@ class TaskRun:
         return phase.name, self.task.phases.index(phase)
 
     def progress(self, now: float) -> float:
+        """Fraction of the task done at absolute time now, 0..1."""
         return self.task.progress(self.elapsed(now))
 
-    def add_error_sample(self, stamp_s: float, error) -> None:
-        """Accumulate one controller-state tracking error (rad) taken inside the task."""
-        if self.t0 <= stamp_s <= self.end_time:
-            e = np.asarray(error, dtype=float)
-            if e.shape == self._sq_error.shape and np.all(np.isfinite(e)):
-                self._sq_error += e * e
-                self._max_error = np.maximum(self._max_error, np.abs(e))
-                self._samples += 1
+    def planned_reference(self, t: float):
+        """(q, dq, ddq) of the plan at absolute time t: what the controller tracks if every
+        segment arrived (the latest segment started at or before t; before the first one the
+        start pose is held)."""
+        t = _time(t, "t")
+        active = None
+        for item in self._plan:
+            if item.stamp_s <= t:
+                active = item
+            else:
+                break
+        if active is None:
+            q = self._start_pose.copy()
+            return q, np.zeros_like(q), np.zeros_like(q)
+        return active.trajectory.sample(t)
 
-    @property
-    def samples(self) -> int:
-        return self._samples
-
-    def rmse(self) -> np.ndarray:
-        """Root mean square tracking error per joint over the samples so far, rad."""
-        if self._samples == 0:
-            return np.full(self._sq_error.shape, np.nan)
-        return np.sqrt(self._sq_error / self._samples)
-
+    # --- stopping -------------------------------------------------------------------------
     def cancel(self) -> None:
         """Forget everything not yet sent."""
         self._queue.clear()
 
+    def stop(self, now: float, reference=None, stop_s: float = 0.5, limits=None) -> JointTrajectorySpline:
+        """Forget everything not sent and return the smooth stop from the reference at ``now``.
 
-def stop_segment(q, dq, ddq, stop_s: float = 0.5) -> JointTrajectorySpline:
-    """A smooth stop (stamp 0 = start now): from (q, dq, ddq) to rest in stop_s seconds.
+        reference: (stamp_s, q, dq) of the controller's latest reference (ControllerState),
+        or None to use the plan. It is carried forward to now: when it agrees with the plan
+        at its stamp (within PLAN_AGREEMENT_RAD) as the plan's state at now plus the
+        controller's offset from the plan at the stamp (exact when the controller follows
+        the plan, whatever the age), otherwise by q + dq age with zero acceleration; the age
+        is clipped to [0, MAX_REFERENCE_AGE_S].
+        limits: (3, 2) position limits the stop's end is clipped into, or None.
+        """
+        now = _time(now, "now")
+        self.cancel()
+        q_plan, dq_plan, ddq_plan = self.planned_reference(now)
+        if reference is None:
+            return stop_segment(q_plan, dq_plan, ddq_plan, stop_s, limits)
+        stamp, q, dq = reference
+        stamp = _time(stamp, "reference stamp")
+        q = _finite(q, "reference position", q_plan.shape)
+        dq = _finite(dq, "reference velocity", q_plan.shape)
+        age = min(max(now - stamp, 0.0), MAX_REFERENCE_AGE_S)
+        q_then, dq_then, _ = self.planned_reference(stamp)
+        if np.max(np.abs(q - q_then)) <= PLAN_AGREEMENT_RAD:
+            q_eval, dq_eval, ddq_eval = self.planned_reference(stamp + age)
+            start, speed, accel = q_eval + (q - q_then), dq_eval + (dq - dq_then), ddq_eval
+        else:
+            start, speed, accel = q + dq * age, dq, np.zeros_like(q)
+        return stop_segment(start, speed, accel, stop_s, limits)
 
-    The end position is q + dq * stop_s / 2 (where a constant deceleration would stop), so
-    the quintic between the two states does not overshoot for moderate accelerations.
+    # --- score ----------------------------------------------------------------------------
+    def add_error_sample(self, stamp_s: float, error, joint_names=None) -> bool:
+        """Accumulate one controller-state tracking error e = q_d - q (rad) stamped stamp_s.
+
+        joint_names: the order of ``error`` (ControllerState.joint_names); None or empty =
+        ACTUATED_JOINTS order. Samples outside [t0, end_time], wrong lengths, unknown joint names and non-finite errors are ignored (returns False):
+        a NaN from a faulted cycle must not poison the score.
+        """
+        try:
+            stamp = float(stamp_s)
+            e = np.asarray(error, dtype=float)
+        except (TypeError, ValueError):
+            return False
+        if not (math.isfinite(stamp) and self.t0 <= stamp <= self.end_time):
+            return False
+        if joint_names:
+            names = list(joint_names)
+            if len(names) != e.size or not set(ACTUATED_JOINTS) <= set(names):
+                return False
+            e = e[[names.index(j) for j in ACTUATED_JOINTS]]
+        if e.shape != self._sq_error.shape or not np.all(np.isfinite(e)):
+            return False
+        self._sq_error += e * e
+        self._max_error = np.maximum(self._max_error, np.abs(e))
+        self._samples += 1
+        return True
+
+    @property
+    def samples(self) -> int:
+        """Number of error samples accumulated."""
+        return self._samples
+
+    def rmse(self) -> np.ndarray:
+        """Root mean square tracking error per joint over the samples so far, rad (NaN if none)."""
+        if self._samples == 0:
+            return np.full(self._sq_error.shape, np.nan)
+        return np.sqrt(self._sq_error / self._samples)
+
+    def max_error(self) -> np.ndarray:
+        """Largest |e| per joint over the samples so far, rad (NaN if none)."""
+        if self._samples == 0:
+            return np.full(self._max_error.shape, np.nan)
+        return self._max_error.copy()
+
+
+def stamped_at_first_point(spline: JointTrajectorySpline) -> JointTrajectorySpline:
+    """The same motion with its stamp (start_time_s) at its first waypoint, whose
+    time_from_start is then 0: the form of one JointTrajectory message per segment."""
+    return JointTrajectorySpline(
+        spline.times - spline.start_time,
+        spline.positions,
+        spline.velocities,
+        spline.accelerations,
+        start_time_s=spline.start_time,
+    )
+
+
+def stop_segment(q, dq, ddq, stop_s: float = 0.5, limits=None) -> JointTrajectorySpline:
+    """A smooth stop (times from 0 = start now): from (q, dq, ddq) to rest in stop_s seconds.
+
+    The end position is q + dq * stop_s / 2 (where a constant deceleration would stop),
+    clipped into ``limits`` ((n, 2) rad) when given; the quintic between the two states
+    matches position, velocity and acceleration at both ends.
     """
-    q = np.asarray(q, dtype=float)
-    dq = np.asarray(dq, dtype=float)
-    ddq = np.asarray(ddq, dtype=float)
+    q = _finite(q, "stop position")
+    if q.ndim != 1:
+        raise SequencerError(f"stop position must be 1-D, got shape {q.shape}")
+    dq = _finite(dq, "stop velocity", q.shape)
+    ddq = _finite(ddq, "stop acceleration", q.shape)
+    stop_s = _time(stop_s, "stop_s")
+    if stop_s <= 0.0:
+        raise SequencerError(f"stop_s must be positive, got {stop_s}")
     end = q + dq * stop_s / 2.0
+    if limits is not None:
+        lim = _finite(limits, "limits", q.shape + (2,))
+        end = np.clip(end, lim[:, 0], lim[:, 1])
     return JointTrajectorySpline(
         [0.0, stop_s], [q, end], velocities=[dq, np.zeros_like(dq)], accelerations=[ddq, np.zeros_like(ddq)]
     )
+
+
+# --- finding tasks -------------------------------------------------------------------------
+
+
+def _user_dir(user_task_dir) -> Path | None:
+    if user_task_dir in (None, ""):
+        return None
+    return Path(str(user_task_dir)).expanduser()
+
+
+def available_tasks(user_task_dir=None) -> list:
+    """Names of the tasks a name can refer to: the user's copies and the shipped tasks, sorted."""
+    folder = _user_dir(user_task_dir)
+    user = {p.stem for p in folder.glob("*.yaml")} if folder is not None and folder.is_dir() else set()
+    return sorted(user | set(list_tasks()))
+
+
+def find_task(name_or_path, user_task_dir=None) -> Path:
+    """The file of a task: a path to a YAML file, else <user_task_dir>/<name>.yaml when it
+    exists (a user's taught copy), else the shipped task. TaskError (listing the available
+    tasks) when there is none."""
+    text = str(name_or_path).strip()
+    if not text:
+        raise TaskError(
+            "<task>", None, f"empty task name; available tasks: {', '.join(available_tasks(user_task_dir))}"
+        )
+    if isinstance(name_or_path, Path) or "/" in text or text.endswith((".yaml", ".yml")):
+        return task_path(Path(text).expanduser())
+    folder = _user_dir(user_task_dir)
+    if folder is not None and (folder / f"{text}.yaml").is_file():
+        return folder / f"{text}.yaml"
+    try:
+        return task_path(text)
+    except TaskError:
+        raise TaskError(
+            text,
+            None,
+            f"unknown task {text!r}; available tasks: {', '.join(available_tasks(user_task_dir)) or '(none)'}",
+        ) from None

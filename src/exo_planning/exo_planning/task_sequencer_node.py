@@ -1,15 +1,16 @@
 """Task sequencer node: runs ADL tasks (paper Fig. 2 "ADL task planning", Fig. 6).
 
-Interfaces (docs/interfaces.md):
-  action  /exo/execute_task   exo_msgs/action/ExecuteTask   goal: task; feedback: phase, progress
-  service /exo/task/start     exo_msgs/srv/StartTask        the same for scripts
-  service /exo/task/stop      std_srvs/srv/Trigger          cancel: stop smoothly and hold
-  topic   /exo/task/request   std_msgs/String (in)          start a task by name
-  topic   /exo/task/status    exo_msgs/TaskStatus (out)     status at status_rate_hz
-  topic   /exo/trajectory     trajectory_msgs/JointTrajectory (out) one per motion segment
-  topic   /exo/glove/command  exo_msgs/GloveCommand (out)   at the phase times
-  topic   /exo/controller_state exo_msgs/ControllerState (in) error samples, e-stop state
-  topic   /exo/estop          std_msgs/Bool (in)            e-stop aborts the task
+Interfaces (docs/interfaces.md; behaviour in exo_planning/README.md, "Nodes"):
+  action  /exo/execute_task     exo_msgs/action/ExecuteTask     goal: task, time_scale, user;
+                                                                feedback: phase, progress; result: RMSE
+  service /exo/task/start       exo_msgs/srv/StartTask          the same for scripts (accepted, reason)
+  service /exo/task/stop        std_srvs/srv/Trigger            cancel: stop smoothly and hold
+  sub     /exo/task/request     std_msgs/String                 "<task> [time_scale]" starts a task
+  pub     /exo/task/status      exo_msgs/TaskStatus             at status_rate_hz (wall clock)
+  pub     /exo/trajectory       trajectory_msgs/JointTrajectory one per motion segment, stamp = start
+  pub     /exo/glove/command    exo_msgs/GloveCommand           at the glove phases' start times
+  sub     /exo/controller_state exo_msgs/ControllerState        error samples, reference, safety state
+  sub     /exo/estop            std_msgs/Bool                   true aborts the task (latched)
 
 The sequencing logic is exo_planning.sequencer (ROS-free); this node only moves messages.
 Task time zero is the moment a goal is accepted, in the node's clock (sim time when
@@ -19,16 +20,20 @@ use_sim_time is true), so a simulated run is reproducible.
 from __future__ import annotations
 
 import threading
-import time
+from dataclasses import dataclass, field
 
+import numpy as np
 import rclpy
 from builtin_interfaces.msg import Duration
+from builtin_interfaces.msg import Time as TimeMsg
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.time import Time
+from rclpy.task import Future
 from std_msgs.msg import Bool, String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -37,17 +42,31 @@ from exo_msgs.action import ExecuteTask
 from exo_msgs.msg import ControllerState, GloveCommand, TaskStatus
 from exo_msgs.srv import StartTask
 from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
-from exo_planning.sequencer import TaskRun, stop_segment
-from exo_planning.tasks import TaskError, list_tasks, load_task
+from exo_planning.sequencer import DEFAULT_USER_TASK_DIR, SequencerError, TaskRun, find_task
+from exo_planning.tasks import TaskError, load_task
+from exo_planning.trajectory import JointTrajectorySpline
+
+#: Approach segments may use at most this fraction of robot.yaml's velocity limits (the
+#: limits are the supervisor's trip level; half leaves room for the tracking error).
+APPROACH_SPEED_FRACTION = 0.5
+#: Safety states of ControllerState that abort a running task (latched in the controller).
+ABORTING_SAFETY_STATES = ("estop", "fault")
 
 
 def seconds_to_stamp(seconds: float):
     """builtin_interfaces/Time from seconds (exact nanoseconds, no float drift)."""
-    return Time(nanoseconds=int(round(seconds * 1e9))).to_msg()
+    ns = int(round(seconds * 1e9))
+    if ns < 0:
+        raise ValueError(f"a stamp cannot be negative, got {seconds} s")
+    return TimeMsg(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
 
-def spline_to_msg(spline, stamp_s: float) -> JointTrajectory:
-    """A JointTrajectorySpline as trajectory_msgs/JointTrajectory (stamp = start time)."""
+def stamp_to_seconds(stamp) -> float:
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def spline_to_msg(spline: JointTrajectorySpline, stamp_s: float) -> JointTrajectory:
+    """A JointTrajectorySpline as trajectory_msgs/JointTrajectory (stamp = start time; 0 = now)."""
     msg = JointTrajectory()
     msg.header.stamp = seconds_to_stamp(stamp_s)
     msg.joint_names = list(ACTUATED_JOINTS)
@@ -62,35 +81,96 @@ def spline_to_msg(spline, stamp_s: float) -> JointTrajectory:
     return msg
 
 
+def msg_to_spline(msg: JointTrajectory) -> JointTrajectorySpline:
+    """The inverse of spline_to_msg (joints reordered to ACTUATED_JOINTS; missing velocities
+    and accelerations are zero). Raises ValueError (TrajectoryError) on malformed messages."""
+    names = list(msg.joint_names)
+    if sorted(names) != sorted(ACTUATED_JOINTS):
+        raise ValueError(f"joint_names must be {list(ACTUATED_JOINTS)}, got {names}")
+    order = [names.index(j) for j in ACTUATED_JOINTS]
+    times, q, dq, ddq = [], [], [], []
+    for i, p in enumerate(msg.points):
+        if len(p.positions) != len(names):
+            raise ValueError(f"point {i}: {len(p.positions)} positions for {len(names)} joints")
+        times.append(p.time_from_start.sec + p.time_from_start.nanosec * 1e-9)
+        q.append([p.positions[k] for k in order])
+        dq.append([p.velocities[k] for k in order] if len(p.velocities) == len(names) else [0.0] * 3)
+        ddq.append([p.accelerations[k] for k in order] if len(p.accelerations) == len(names) else [0.0] * 3)
+    return JointTrajectorySpline(times, q, dq, ddq, start_time_s=stamp_to_seconds(msg.header.stamp))
+
+
+@dataclass
+class _Job:
+    """One task execution and how it ended. source: action | service | topic."""
+
+    run: TaskRun
+    source: str
+    goal: object = None
+    done: Future = field(default_factory=Future)
+    state: str = "running"
+    message: str = ""
+    ended_at: float | None = None  # node-clock time of the end, s
+    cancel_by_goal: bool = False
+    states_seen: int = 0
+
+
 class TaskSequencer(Node):
-    def __init__(self):
-        super().__init__("task_sequencer")
-        self.declare_parameter("user", "", ParameterDescriptor(description="user profile name (config/users)"))
-        self.declare_parameter(
-            "lookahead_s",
-            0.5,
-            ParameterDescriptor(description="how early each trajectory segment is sent before its start, s"),
+    def __init__(self, **kwargs):
+        super().__init__("task_sequencer", **kwargs)
+
+        def declare(name, default, description, read_only=False):
+            self.declare_parameter(name, default, ParameterDescriptor(description=description, read_only=read_only))
+
+        declare("user", "", "user profile (config/users); a goal naming another user is refused", True)
+        declare(
+            "user_task_dir",
+            DEFAULT_USER_TASK_DIR,
+            "folder searched first for <task>.yaml (teach mode's per-user copies); empty: shipped tasks only",
         )
-        self.declare_parameter("status_rate_hz", 10.0, ParameterDescriptor(description="TaskStatus rate, Hz"))
-        self.declare_parameter("stop_duration_s", 0.5, ParameterDescriptor(description="smooth stop on cancel, s"))
+        declare("lookahead_s", 0.5, "how early each trajectory segment is sent before its start time, s")
+        declare("tick_period_s", 0.01, "period of the send timer (node clock: sim time with use_sim_time), s", True)
+        declare("status_rate_hz", 10.0, "TaskStatus and action feedback rate (wall clock), Hz", True)
+        declare("stop_duration_s", 0.5, "length of the smooth stop sent on a cancel, s")
+        declare("approach_s", 5.0, "longest approach from the arm's pose to the task's initial pose, s")
+        declare(
+            "require_controller_state",
+            False,
+            "refuse tasks until a ControllerState has been received (a live controller)",
+        )
+        declare(
+            "controller_timeout_s",
+            1.0,
+            "abort a running task when ControllerStates stop for this long (node clock), s; 0 = never",
+        )
+        declare("result_grace_s", 0.2, "after the task's end, wait this long for its last controller states, s")
+        declare("estop_ack_timeout_s", 1.0, "an /exo/estop is cleared by 'ok' states only this long after it, s")
+        declare("grip_strength", 1.0, "GloveCommand.grip_strength of a close command, 0..1")
+
         user = self.get_parameter("user").value or None
         self._model = load_robot_model(user=user)
+        self._limits = self._model.position_limits_rad.copy()
         self._lock = threading.RLock()
-        self._run: TaskRun | None = None
-        self._state = "idle"
-        self._message = ""
-        self._done = threading.Event()
-        self._estopped = False
-        self._last_reference = None  # (q, dq) from the controller state
+        self._job: _Job | None = None
+        self._prepared = None  # (goal request, Task) checked by the goal callback
+        self._accept_refusals = {}  # goal id (bytes) -> reason, when a start raced another
+        self._estop: str | None = None  # reason while the e-stop latch is set
+        self._estop_at = 0.0
+        self._estop_acked = False
+        self._ctrl = None  # latest controller reference: (stamp_s, q, dq) in ACTUATED_JOINTS order
+        self._ctrl_arrival = None  # node-clock time it arrived, s
+        self._ctrl_safety = None  # (state, reason) of the latest ControllerState
 
-        timers = MutuallyExclusiveCallbackGroup()
         self._reentrant = ReentrantCallbackGroup()
-        self._traj_pub = self.create_publisher(JointTrajectory, "/exo/trajectory", 10)
-        self._glove_pub = self.create_publisher(GloveCommand, "/exo/glove/command", 10)
-        self._status_pub = self.create_publisher(TaskStatus, "/exo/task/status", 10)
-        self.create_subscription(ControllerState, "/exo/controller_state", self._on_controller_state, 10)
-        self.create_subscription(Bool, "/exo/estop", self._on_estop, 10)
-        self.create_subscription(String, "/exo/task/request", self._on_request, 10)
+        # No QoS event handlers: each is one more entity in every wait of the executor, and
+        # the node wakes at the rate of the clock and of the controller states.
+        quiet_pub = {"event_callbacks": PublisherEventCallbacks(use_default_callbacks=False)}
+        quiet_sub = {"event_callbacks": SubscriptionEventCallbacks(use_default_callbacks=False)}
+        self._traj_pub = self.create_publisher(JointTrajectory, "/exo/trajectory", 10, **quiet_pub)
+        self._glove_pub = self.create_publisher(GloveCommand, "/exo/glove/command", 10, **quiet_pub)
+        self._status_pub = self.create_publisher(TaskStatus, "/exo/task/status", 10, **quiet_pub)
+        self.create_subscription(ControllerState, "/exo/controller_state", self._on_controller_state, 10, **quiet_sub)
+        self.create_subscription(Bool, "/exo/estop", self._on_estop, 10, **quiet_sub)
+        self.create_subscription(String, "/exo/task/request", self._on_request, 10, **quiet_sub)
         self.create_service(StartTask, "/exo/task/start", self._on_start_service)
         self.create_service(Trigger, "/exo/task/stop", self._on_stop_service)
         self._action = ActionServer(
@@ -100,197 +180,353 @@ class TaskSequencer(Node):
             execute_callback=self._execute,
             goal_callback=self._on_goal,
             handle_accepted_callback=self._on_accepted,
-            cancel_callback=lambda _: CancelResponse.ACCEPT,
+            cancel_callback=self._on_cancel,
             callback_group=self._reentrant,
         )
-        self.create_timer(0.01, self._tick, callback_group=timers)
+        self.create_timer(
+            float(self.get_parameter("tick_period_s").value),
+            self._tick,
+            callback_group=MutuallyExclusiveCallbackGroup(),
+        )
         rate = float(self.get_parameter("status_rate_hz").value)
-        self.create_timer(1.0 / rate, self._publish_status, callback_group=timers)
-        self.get_logger().info(f"task sequencer ready; tasks: {', '.join(list_tasks())}")
+        self.create_timer(
+            1.0 / rate,
+            self._publish_status,
+            callback_group=MutuallyExclusiveCallbackGroup(),
+            clock=Clock(clock_type=ClockType.STEADY_TIME),
+        )
+        self.get_logger().info(
+            f"task sequencer ready (user {self._model.user!r}); tasks from "
+            f"{self.get_parameter('user_task_dir').value or '(none)'} and the shipped folder"
+        )
 
-    # --- starting -------------------------------------------------------------------------
+    # --- helpers --------------------------------------------------------------------------
     def _now(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
 
-    def _refusal(self, task: str, time_scale: float) -> str:
-        """Why a task cannot start now ('' when it can)."""
-        with self._lock:
-            if self._estopped:
-                return "e-stop is active: reset the controller first"
-            if self._state == "running":
-                return f"task {self._run.task.name!r} is running; cancel it first"
-        try:
-            self._load(task, time_scale)
-        except TaskError as exc:
-            return str(exc)
+    def _param(self, name):
+        return self.get_parameter(name).value
+
+    def _load(self, task: str, time_scale: float, user: str = ""):
+        """The Task for a request; TaskError with the reason when it cannot run."""
+        if user and user != self._model.user:
+            raise TaskError(task, None, f"goal is for user {user!r} but this system runs user {self._model.user!r}")
+        scale = 1.0 if time_scale in (0.0, None) else float(time_scale)
+        if not np.isfinite(scale) or scale <= 0.0:
+            raise TaskError(task, None, f"time_scale must be positive (0 = 1.0), got {time_scale}")
+        path = find_task(task, self._param("user_task_dir"))
+        return load_task(path, self._model, time_scale=scale)
+
+    def _refusal_locked(self) -> str:
+        """Why no task can start now ('' when one can). Caller holds the lock."""
+        if self._estop is not None:
+            return f"e-stop is active ({self._estop}): reset the controller first; a new goal is needed afterwards"
+        if self._ctrl_safety is not None and self._ctrl_safety[0] in ABORTING_SAFETY_STATES:
+            state, reason = self._ctrl_safety
+            return f"the controller is in {state} ({reason or 'no reason given'}): reset it first"
+        job = self._job
+        if job is not None and job.state == "running":
+            return f"task {job.run.task.name!r} is running; cancel it first"
+        if self._param("require_controller_state"):
+            if self._ctrl_arrival is None:
+                return "no controller state received yet: is the joint controller running?"
+            timeout = float(self._param("controller_timeout_s"))
+            age = self._now() - self._ctrl_arrival
+            if timeout > 0.0 and age > timeout:
+                return f"the last controller state is {age:.2f} s old: is the joint controller running?"
         return ""
 
-    def _load(self, task: str, time_scale: float):
-        scale = 1.0 if time_scale in (0.0, None) else float(time_scale)
-        if not scale > 0.0:
-            raise TaskError(task, None, f"time_scale must be positive, got {time_scale}")
-        return load_task(task, self._model, time_scale=scale)
+    def _measured_start(self):
+        """The controller's reference now, if a recent ControllerState gave one."""
+        if self._ctrl is None:
+            return None
+        timeout = float(self._param("controller_timeout_s"))
+        if timeout > 0.0 and self._now() - self._ctrl_arrival > timeout:
+            return None
+        return self._ctrl[1]
 
-    def _start(self, task_name: str, time_scale: float) -> str:
+    # --- starting -------------------------------------------------------------------------
+    def _make_run(self, task) -> TaskRun:
+        """A TaskRun of task starting now (SequencerError when the approach is infeasible)."""
+        return TaskRun(
+            task,
+            self._now(),
+            lookahead_s=float(self._param("lookahead_s")),
+            measured_start=self._measured_start(),
+            approach_s=float(self._param("approach_s")),
+            max_approach_speed_rad_s=APPROACH_SPEED_FRACTION * self._model.velocity_limits_rad_s,
+        )
+
+    def _start(self, task_name: str, time_scale: float, source: str, user: str = "", goal=None, task=None) -> str:
         """Start a task now; returns '' or the reason it was refused."""
-        reason = self._refusal(task_name, time_scale)
-        if reason:
-            self.get_logger().warning(f"refused task {task_name!r}: {reason}")
-            return reason
-        task = self._load(task_name, time_scale)
+        reason = ""
         with self._lock:
-            self._run = TaskRun(task, self._now(), lookahead_s=float(self.get_parameter("lookahead_s").value))
-            self._state = "running"
-            self._message = ""
-            self._done.clear()
-        self.get_logger().info(f"task {task.name!r} started at t = {self._run.t0:.3f} s ({task.duration_s:.1f} s long)")
+            reason = self._refusal_locked()
+            if not reason:
+                try:
+                    task = task if task is not None else self._load(task_name, time_scale, user)
+                    run = self._make_run(task)
+                except (TaskError, SequencerError) as exc:
+                    reason = str(exc)
+            if not reason:
+                self._job = _Job(run, source, goal)
+        if reason:
+            self.get_logger().warning(f"refused task {task_name!r} ({source}): {reason}")
+            return reason
+        self.get_logger().info(
+            f"task {task.name!r} started ({source}) at t = {run.t0:.3f} s, {task.duration_s:.2f} s long"
+            + (", approaching the initial pose first" if run.approach else "")
+        )
+        self._tick()  # send what is due at t0 (an approach) without waiting for the timer
         return ""
 
     def _on_goal(self, goal):
-        reason = self._refusal(goal.task, goal.time_scale)
+        with self._lock:
+            reason = self._refusal_locked()
+        if not reason:
+            try:
+                task = self._load(goal.task, goal.time_scale, goal.user)
+                with self._lock:
+                    self._make_run(task)  # a dry run: refuse an infeasible approach here, with the reason
+                self._prepared = (goal, task)
+            except (TaskError, SequencerError) as exc:
+                reason = str(exc)
         if reason:
-            self.get_logger().warning(f"refused goal {goal.task!r}: {reason}")
+            self.get_logger().warning(f"rejected goal {goal.task!r}: {reason}")
             return GoalResponse.REJECT
         return GoalResponse.ACCEPT
 
     def _on_accepted(self, goal_handle):
-        reason = self._start(goal_handle.request.task, goal_handle.request.time_scale)
-        if reason:  # raced with another start between goal check and acceptance
-            self._message = reason
+        request = goal_handle.request
+        prepared = self._prepared
+        task = prepared[1] if prepared is not None and prepared[0] is request else None
+        self._prepared = None
+        reason = self._start(request.task, request.time_scale, "action", request.user, goal_handle, task)
+        if reason:  # raced with another start between the goal check and the acceptance
+            self._accept_refusals[bytes(goal_handle.goal_id.uuid)] = reason
         goal_handle.execute()
 
     def _on_request(self, msg: String):
-        self._start(msg.data.strip(), 1.0)
+        words = msg.data.split()
+        if not words or len(words) > 2:
+            self.get_logger().warning(f"/exo/task/request: expected '<task> [time_scale]', got {msg.data!r}")
+            return
+        try:
+            scale = float(words[1]) if len(words) == 2 else 1.0
+        except ValueError:
+            self.get_logger().warning(f"/exo/task/request: time_scale must be a number, got {words[1]!r}")
+            return
+        self._start(words[0], scale, "topic")
 
     def _on_start_service(self, request, response):
-        reason = self._start(request.task, request.time_scale)
+        reason = self._start(request.task, request.time_scale, "service")
         response.accepted = not reason
         response.reason = reason
         return response
 
     # --- stopping -------------------------------------------------------------------------
-    def _finish(self, state: str, message: str) -> None:
-        with self._lock:
-            if self._state != "running":
-                return
-            self._state = state
-            self._message = message
-            if self._run is not None:
-                self._run.cancel()
-            self._done.set()
-        log = self.get_logger().info if state == "succeeded" else self.get_logger().warning
-        log(f"task {state}: {message}")
-
-    def _cancel(self, why: str) -> bool:
-        with self._lock:
-            if self._state != "running":
-                return False
-            reference = self._last_reference
-        if reference is not None:
-            q, dq = reference
-            stop = stop_segment(q, dq, [0.0] * len(q), float(self.get_parameter("stop_duration_s").value))
-            self._traj_pub.publish(spline_to_msg(stop, 0.0))  # stamp 0: start now
-        name, _ = self._run.phase(self._now())
-        self._finish("canceled", f"{why} during phase {name}; holding the pose")
+    def _finish_locked(self, job: _Job, state: str, message: str) -> bool:
+        if job.state != "running":
+            return False
+        job.run.cancel()
+        job.state, job.message, job.ended_at = state, message, self._now()
+        job.done.set_result(state)
+        # rclpy ties a severity to each logging call site: one call per severity.
+        if state == "succeeded":
+            self.get_logger().info(f"task {job.run.task.name!r} {state}: {message}")
+        else:
+            self.get_logger().warning(f"task {job.run.task.name!r} {state}: {message}")
         return True
 
+    def _stop(self, why: str, by_goal=None) -> str:
+        """Stop the running task smoothly (a cancel); returns '' or why nothing was stopped."""
+        with self._lock:
+            job = self._job
+            if job is None or job.state != "running":
+                return "no task is running"
+            if by_goal is not None and job.goal is not by_goal:
+                return "that goal is not the running task"
+            now = self._now()
+            stop_s = float(self._param("stop_duration_s"))
+            spline = job.run.stop(now, self._ctrl, stop_s, self._limits)
+            self._traj_pub.publish(spline_to_msg(spline, 0.0))  # stamp 0: start now
+            name, _ = job.run.phase(now)
+            job.cancel_by_goal = by_goal is not None
+            q0, dq0 = spline.positions[0], spline.velocities[0]
+            self._finish_locked(
+                job,
+                "canceled",
+                f"{why} at t = {job.run.elapsed(now):.3f} s during phase {name}; stopping in {stop_s:.2f} s "
+                f"from {np.round(q0, 4).tolist()} rad at {np.round(dq0, 4).tolist()} rad/s and holding",
+            )
+        return ""
+
+    def _on_cancel(self, goal_handle):
+        reason = self._stop("goal canceled", by_goal=goal_handle)
+        if reason:
+            self.get_logger().warning(f"cancel refused: {reason}")
+            return CancelResponse.REJECT
+        return CancelResponse.ACCEPT
+
     def _on_stop_service(self, request, response):
-        response.success = self._cancel("stop requested")
-        response.message = self._message if response.success else "no task is running"
+        reason = self._stop("stop requested (/exo/task/stop)")
+        response.success = not reason
+        with self._lock:
+            response.message = reason or self._job.message
         return response
 
-    def _on_estop(self, msg: Bool):
-        if msg.data:
-            self._enter_estop("e-stop topic")
-
-    def _enter_estop(self, source: str):
+    def _abort(self, message: str) -> None:
         with self._lock:
-            already = self._estopped
-            self._estopped = True
-        if not already:
-            self.get_logger().error(f"e-stop ({source}): task aborted; a new goal is needed after the reset")
-        self._finish("aborted", f"e-stop ({source})")
+            if self._job is not None:
+                self._finish_locked(self._job, "aborted", message)
 
-    def _on_controller_state(self, msg: ControllerState):
-        if msg.safety_state == "estop":
-            self._enter_estop("controller")
+    def _on_estop(self, msg: Bool):
+        if not msg.data:
             return
         with self._lock:
-            if self._estopped and msg.safety_state == "ok":
-                self._estopped = False
-                self.get_logger().info("e-stop reset seen; ready for a new goal")
-            self._last_reference = (list(msg.reference_position), list(msg.reference_velocity))
-            run = self._run if self._state == "running" else None
-        if run is not None:
-            stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
-            run.add_error_sample(stamp, msg.error)
+            fresh = self._estop is None
+            if fresh:
+                self._estop = "/exo/estop"
+                self._estop_at = self._now()
+                self._estop_acked = False
+        if fresh:
+            self.get_logger().error("e-stop (/exo/estop): task aborted; a new goal is needed after the reset")
+        self._abort("e-stop (/exo/estop): motors off; reset the controller, then send a new goal")
+
+    def _on_controller_state(self, msg: ControllerState):
+        stamp = stamp_to_seconds(msg.header.stamp)
+        names = list(msg.joint_names)
+        try:
+            order = [names.index(j) for j in ACTUATED_JOINTS] if names else [0, 1, 2]
+            q = np.asarray(msg.reference_position, dtype=float)[order]
+            dq = np.asarray(msg.reference_velocity, dtype=float)[order]
+        except (ValueError, IndexError):
+            self.get_logger().error(
+                f"controller state ignored: needs joints {list(ACTUATED_JOINTS)} with reference position and "
+                f"velocity, got {names}",
+                throttle_duration_sec=5.0,
+            )
+            return
+        state, reason = msg.safety_state, msg.safety_reason
+        now = self._now()
+        with self._lock:
+            self._ctrl_safety = (state, reason)
+            self._ctrl_arrival = now
+            if np.all(np.isfinite(q)) and np.all(np.isfinite(dq)):
+                self._ctrl = (stamp, q, dq)
+            job = self._job if self._job is not None and self._job.state == "running" else None
+            if state == "estop":
+                fresh = self._estop is None
+                if fresh:
+                    self._estop = f"controller: {reason or 'e-stop'}"
+                self._estop_acked = True
+            elif state == "ok" and self._estop is not None:
+                if self._estop_acked or now - self._estop_at > float(self._param("estop_ack_timeout_s")):
+                    self.get_logger().info(f"e-stop ({self._estop}) reset seen: ready for a new goal")
+                    self._estop = None
+            if job is not None:
+                if state in ABORTING_SAFETY_STATES:
+                    self._finish_locked(
+                        job, "aborted", f"controller {state} ({reason or 'no reason given'}); a new goal is needed"
+                    )
+                else:
+                    job.run.add_error_sample(stamp, msg.error, names or None)
+                    job.states_seen += 1
 
     # --- running --------------------------------------------------------------------------
     def _tick(self):
         with self._lock:
-            if self._state != "running":
+            job = self._job
+            if job is None or job.state != "running":
                 return
-            run = self._run
-        now = self._now()
-        for item in run.due(now):
-            if item.kind == "trajectory":
-                self._traj_pub.publish(spline_to_msg(item.trajectory, item.stamp_s))
-            else:
-                msg = GloveCommand()
-                msg.header.stamp = seconds_to_stamp(item.stamp_s)
-                msg.command = GloveCommand.CLOSE if item.glove == "close" else GloveCommand.OPEN
-                msg.grip_strength = 1.0 if item.glove == "close" else 0.0
-                self._glove_pub.publish(msg)
-                self.get_logger().info(f"glove {item.glove} at t = {item.stamp_s - run.t0:.3f} s ({item.phase})")
-        if run.finished(now):
-            rmse = ", ".join(f"{j} {e:.4f}" for j, e in zip(ACTUATED_JOINTS, run.rmse(), strict=True))
-            self._finish("succeeded", f"{run.task.name} done; RMSE rad: {rmse}")
+            run = job.run
+            now = self._now()
+            for item in run.due(now):
+                if item.kind == "trajectory":
+                    self._traj_pub.publish(spline_to_msg(item.trajectory, item.stamp_s))
+                else:
+                    msg = GloveCommand()
+                    msg.header.stamp = seconds_to_stamp(item.stamp_s)
+                    msg.command = GloveCommand.CLOSE if item.glove == "close" else GloveCommand.OPEN
+                    msg.grip_strength = float(self._param("grip_strength")) if item.glove == "close" else 0.0
+                    self._glove_pub.publish(msg)
+                    self.get_logger().info(f"glove {item.glove} at t = {now - run.t0:.3f} s ({item.phase})")
+            timeout = float(self._param("controller_timeout_s"))
+            if job.states_seen and timeout > 0.0 and now - self._ctrl_arrival > timeout:
+                self._finish_locked(
+                    job, "aborted", f"no controller state for {now - self._ctrl_arrival:.2f} s: controller lost"
+                )
+                return
+            last_stamp = self._ctrl[0] if self._ctrl is not None else -np.inf
+            if run.finished(now) and (
+                last_stamp >= run.end_time or now >= run.end_time + self._param("result_grace_s")
+            ):
+                rmse = ", ".join(f"{j} {e:.4f}" for j, e in zip(ACTUATED_JOINTS, run.rmse(), strict=True))
+                self._finish_locked(job, "succeeded", f"{run.task.name} done; RMSE (rad) {rmse}; {run.samples} samples")
 
     def _status(self) -> TaskStatus:
         msg = TaskStatus()
-        msg.header.stamp = self.get_clock().now().to_msg()
         with self._lock:
-            run, state = self._run, self._state
-        msg.state = state
-        if run is not None:
-            now = self._now() if state == "running" else min(self._now(), run.end_time)
+            job = self._job
+            now = self._now()
+            msg.header.stamp = seconds_to_stamp(now)
+            if job is None:
+                msg.state = "idle"
+                return msg
+            run = job.run
+            msg.state = job.state
+            t = now if job.ended_at is None else job.ended_at
             msg.task = run.task.name
-            msg.phase, msg.phase_index = run.phase(now)
-            msg.progress = float(run.progress(now)) if state != "succeeded" else 1.0
-            msg.elapsed = float(run.elapsed(now))
+            msg.phase, msg.phase_index = run.phase(t)
+            msg.progress = 1.0 if job.state == "succeeded" else float(run.progress(t))
+            msg.elapsed = float(now - run.t0) if job.ended_at is None else float(run.elapsed(t))
             msg.duration = float(run.task.duration_s)
         return msg
 
     def _publish_status(self):
-        self._status_pub.publish(self._status())
-
-    def _execute(self, goal_handle):
-        result = ExecuteTask.Result()
-        result.joint_names = list(ACTUATED_JOINTS)
+        status = self._status()
+        self._status_pub.publish(status)
         with self._lock:
-            run = self._run
-            refused = self._message if self._state != "running" else ""
-        if refused or run is None:
+            job = self._job
+        if job is not None and job.goal is not None and job.state == "running":
+            feedback = ExecuteTask.Feedback(
+                phase=status.phase, phase_index=status.phase_index, progress=status.progress, elapsed=status.elapsed
+            )
+            job.goal.publish_feedback(feedback)
+
+    async def _sleep(self, seconds: float) -> None:
+        """Yield to the executor for about `seconds` of wall time (inside a coroutine callback)."""
+        future = Future()
+        timer = self.create_timer(
+            seconds, lambda: future.done() or future.set_result(None), clock=Clock(clock_type=ClockType.STEADY_TIME)
+        )
+        try:
+            await future
+        finally:
+            self.destroy_timer(timer)
+
+    async def _execute(self, goal_handle):
+        """The action's execute callback, a coroutine: it waits for the job to end without
+        holding a thread, so the node runs on a SingleThreadedExecutor."""
+        result = ExecuteTask.Result(joint_names=list(ACTUATED_JOINTS))
+        refused = self._accept_refusals.pop(bytes(goal_handle.goal_id.uuid), None)
+        with self._lock:
+            job = self._job if self._job is not None and self._job.goal is goal_handle else None
+        if refused is not None or job is None:
             goal_handle.abort()
             result.success = False
             result.message = refused or "task did not start"
             return result
-        while not self._done.wait(0.1):
-            if goal_handle.is_cancel_requested:
-                self._cancel("goal canceled")
-                break
-            status = self._status()
-            feedback = ExecuteTask.Feedback()
-            feedback.phase, feedback.phase_index = status.phase, status.phase_index
-            feedback.progress, feedback.elapsed = status.progress, status.elapsed
-            goal_handle.publish_feedback(feedback)
-        self._done.wait(1.0)
-        # The last controller states of the task may still be in flight.
-        time.sleep(0.05)
+        await job.done
+        if job.cancel_by_goal:  # the server marks the goal canceling right after the cancel callback
+            for _ in range(200):
+                if goal_handle.is_cancel_requested:
+                    break
+                await self._sleep(0.01)
         with self._lock:
-            state, message = self._state, self._message
-        result.rmse = [float(e) for e in run.rmse()]
-        result.elapsed = float(run.elapsed(min(self._now(), run.end_time)))
+            state, message, run = job.state, job.message, job.run
+            result.rmse = [float(e) for e in run.rmse()]
+            result.elapsed = float(run.elapsed(job.ended_at if job.ended_at is not None else self._now()))
         result.message = message
         result.success = state == "succeeded"
         if state == "succeeded":
@@ -304,16 +540,20 @@ class TaskSequencer(Node):
 
 def main(args=None):
     rclpy.init(args=args)
-    node = TaskSequencer()
-    executor = MultiThreadedExecutor(num_threads=3)
-    executor.add_node(node)
+    node = None
+    # One thread: rclpy's MultiThreadedExecutor costs several times more CPU per callback,
+    # and at 1 kHz of clock and controller states that lag shows as sim-time latency.
+    executor = SingleThreadedExecutor()
     try:
+        node = TaskSequencer()
+        executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
         executor.shutdown()
-        node.destroy_node()
+        if node is not None:
+            node.destroy_node()
         rclpy.try_shutdown()
 
 

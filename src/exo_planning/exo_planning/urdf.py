@@ -21,7 +21,7 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from .robot_model import ACTUATED_JOINTS, JOINT_NAMES, RobotModel
+from .robot_model import ACTUATED_JOINTS, JOINT_NAMES, RobotModel, RobotModelError, load_robot_model
 
 LINK_NAMES = (
     "base_link",
@@ -198,3 +198,51 @@ def robot_urdf(model: RobotModel, include_human: bool = True, fixed_shoulder_rot
     )
     parts.append("</robot>\n")
     return "".join(parts)
+
+
+def main(argv=None) -> int:
+    """Console script ``robot_urdf``: print (or write with --out) the URDF of the user's arm.
+
+    argv: the arguments without the program name (default sys.argv[1:]). Exit status 0,
+    or 2 with the reason on stderr for an unknown/malformed user profile or unwritable file.
+    """
+    import argparse
+    import sys
+    from pathlib import Path
+
+    parser = argparse.ArgumentParser(
+        prog="robot_urdf", description="URDF of the exoskeleton arm from robot.yaml and a user profile."
+    )
+    parser.add_argument("--user", default=None, help="user profile name (config/users) or path; default: default")
+    parser.add_argument("--out", default=None, help="write the URDF to this file instead of standard output")
+    parser.add_argument("--exo-only", action="store_true", help="inertials of the exoskeleton alone (no human arm)")
+    parser.add_argument(
+        "--revolute-shoulder-rotation", action="store_true", help="joint 2 as a revolute joint locked at 90 deg"
+    )
+    args = parser.parse_args(sys.argv[1:] if argv is None else list(argv))
+    try:
+        model = load_robot_model(user=args.user)
+    except (RobotModelError, OSError) as exc:
+        print(f"robot_urdf: {exc}", file=sys.stderr)
+        return 2
+    text = robot_urdf(
+        model, include_human=not args.exo_only, fixed_shoulder_rotation=not args.revolute_shoulder_rotation
+    )
+    if args.out is None:
+        sys.stdout.write(text)
+        return 0
+    try:
+        Path(args.out).expanduser().write_text(text, encoding="utf-8")
+    except OSError as exc:
+        print(f"robot_urdf: cannot write {args.out}: {exc}", file=sys.stderr)
+        return 2
+    print(
+        f"robot_urdf: wrote {args.out} (user {model.user!r}, L_u = {model.link_lengths[0]} m, "
+        f"L_f = {model.link_lengths[1]} m)",
+        file=sys.stderr,
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from exo_planning.kinematics import (
     KinematicsError,
     UnreachableError,

@@ -5,6 +5,7 @@ import re
 import numpy as np
 import pytest
 import yaml
+
 from exo_planning.kinematics import hand_position
 from exo_planning.robot_model import load_robot_model
 from exo_planning.tasks import TaskError, list_tasks, load_task, parse_task, task_path

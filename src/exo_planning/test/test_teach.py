@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import yaml
+
 from exo_planning.kinematics import hand_position
 from exo_planning.robot_model import load_robot_model
 from exo_planning.tasks import load_task, task_path

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from exo_planning.trajectory import JointTrajectorySpline, TrajectoryError, hold, min_jerk_peak_speed, min_jerk_segment
 
 

@@ -5,6 +5,7 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
+
 from exo_planning.kinematics import forward_kinematics
 from exo_planning.robot_model import ACTUATED_JOINTS, JOINT_NAMES, load_robot_model
 from exo_planning.urdf import robot_urdf, rotation_to_rpy

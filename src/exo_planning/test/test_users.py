@@ -1,6 +1,7 @@
 """User profiles (config/users): the Table IV subject and a taller user."""
 
 import numpy as np
+
 from exo_planning.kinematics import hand_position
 from exo_planning.robot_model import load_robot_model
 

@@ -1,0 +1,228 @@
+"""Task sequencing (ROS-free): send times and stamps, approach, smooth stop, RMSE, task lookup."""
+
+import numpy as np
+import pytest
+
+from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
+from exo_planning.sequencer import (
+    APPROACH_TOLERANCE_RAD,
+    MAX_REFERENCE_AGE_S,
+    SequencerError,
+    TaskRun,
+    available_tasks,
+    find_task,
+    stop_segment,
+)
+from exo_planning.tasks import TaskError, load_task, parse_task, task_path
+
+MODEL = load_robot_model()
+DRINKING = load_task("drinking", MODEL, time_scale=0.1)
+T0 = 100.25
+
+
+def _drain(run, until, step=0.001):
+    """(send time, item) of everything due, stepping the clock like the node's timer."""
+    sent = []
+    for now in np.arange(run.t0, until, step):
+        sent += [(now, item) for item in run.due(now)]
+    return sent
+
+
+def test_segments_and_glove_commands_are_stamped_at_their_phase_start_and_sent_one_lookahead_early():
+    run = TaskRun(DRINKING, T0, lookahead_s=0.5)
+    moves = [p for p in DRINKING.phases if p.kind == "move"]
+    sent = _drain(run, run.end_time + 0.01)
+    segments = [(t, item) for t, item in sent if item.kind == "trajectory"]
+    assert [item.phase for _, item in segments] == [p.name for p in moves]
+    for (t, item), phase in zip(segments, moves, strict=True):
+        assert item.stamp_s == pytest.approx(T0 + phase.start_s, abs=1e-12)
+        assert item.trajectory.start_time_s == item.stamp_s  # the message stamp is the first point's time
+        np.testing.assert_allclose(item.trajectory.times_from_start, [0.0, phase.duration_s], atol=1e-12)
+        np.testing.assert_allclose(item.trajectory.positions, [phase.start_joints, phase.target_joints])
+        assert item.stamp_s - 0.5 <= t < item.stamp_s - 0.5 + 0.001  # at the first tick after its send time
+    gloves = [(t, item) for t, item in sent if item.kind == "glove"]
+    assert [(item.glove, item.phase) for _, item in gloves] == [("close", "grasp"), ("open", "release")]
+    for t, item in gloves:
+        event = next(e for e in DRINKING.glove_events if e.phase == item.phase)
+        assert item.stamp_s == pytest.approx(T0 + event.time_s, abs=1e-12)
+        assert item.stamp_s - 0.5 <= t < item.stamp_s - 0.5 + 0.001  # one lookahead early too
+    assert run.pending == 0 and run.finished(run.end_time) and not run.finished(run.end_time - 1e-6)
+
+
+def test_the_segments_reproduce_the_whole_task_trajectory():
+    """What the controller follows (the latest segment started) equals the task's one spline."""
+    run = TaskRun(DRINKING, T0)
+    whole = DRINKING.trajectory(T0)
+    times = np.random.default_rng(3).uniform(T0 - 1.0, run.end_time + 1.0, 200)
+    for t in times:
+        for got, expected in zip(run.planned_reference(t), whole.sample(t), strict=True):
+            np.testing.assert_allclose(got, expected, atol=1e-12)
+
+
+def test_phase_and_progress_follow_task_time():
+    run = TaskRun(DRINKING, T0)
+    assert run.phase(T0 + 1.5) == ("grasp", 2)  # 13-18 s of Fig. 6 at time_scale 0.1
+    assert run.phase(T0 - 5.0) == ("initial_hold", 0)
+    assert run.progress(T0 + 3.4) == pytest.approx(0.5)
+    assert run.elapsed(T0 - 1.0) == 0.0
+
+
+def test_an_approach_runs_from_the_arm_to_the_initial_pose_within_the_first_hold():
+    start = DRINKING.initial_pose + np.array([0.05, -0.1, 0.2])
+    run = TaskRun(DRINKING, T0, measured_start=start, approach_s=5.0)
+    assert run.approach
+    first = run.due(T0)
+    assert [(i.phase, i.stamp_s) for i in first] == [("approach", T0)]
+    approach = first[0].trajectory
+    assert approach.duration == pytest.approx(DRINKING.phases[0].duration_s)  # 0.8 s < approach_s
+    np.testing.assert_allclose(run.planned_reference(T0)[0], start)
+    np.testing.assert_allclose(run.planned_reference(T0 + 0.8)[0], DRINKING.initial_pose, atol=1e-12)
+    # Continuous into the first move: the approach ends where reach_grasp begins, at rest.
+    q, dq, _ = run.planned_reference(T0 + 0.8 - 1e-9)
+    np.testing.assert_allclose(q, DRINKING.phases[1].start_joints, atol=1e-9)
+    np.testing.assert_allclose(dq, 0.0, atol=1e-6)
+    near = TaskRun(DRINKING, T0, measured_start=DRINKING.initial_pose + APPROACH_TOLERANCE_RAD / 2)
+    assert not near.approach and near.due(T0) == []
+
+
+def test_an_approach_that_would_be_too_fast_or_has_no_hold_is_refused():
+    far = DRINKING.initial_pose + np.array([0.0, 0.0, 0.6])
+    with pytest.raises(SequencerError, match=r"elbow_flexion at 1\.41 rad/s, above 1\.00 rad/s"):
+        TaskRun(DRINKING, T0, measured_start=far, max_approach_speed_rad_s=np.ones(3))
+    text = task_path("drinking").read_text().replace("  - {phase: initial_hold, kind: hold, duration_s: 8.0}\n", "")
+    no_hold = parse_task(text, MODEL)
+    assert no_hold.phases[0].kind == "move"
+    with pytest.raises(SequencerError, match="begins with a move step"):
+        TaskRun(no_hold, T0, measured_start=no_hold.initial_pose + 0.1)
+    with pytest.raises(SequencerError, match="measured_start"):
+        TaskRun(DRINKING, T0, measured_start=[0.0, np.nan, 1.0])
+
+
+def test_stop_segment_brings_the_reference_to_rest_without_reversing():
+    q, dq, ddq = np.array([0.3, -1.0, 1.6]), np.array([0.8, -0.4, 0.0]), np.zeros(3)
+    stop = stop_segment(q, dq, ddq, 0.5)
+    np.testing.assert_allclose(stop.sample(0.0)[0], q)
+    np.testing.assert_allclose(stop.sample(0.0)[1], dq)
+    end_q, end_v, end_a = stop.sample(0.5)
+    np.testing.assert_allclose(end_q, q + dq * 0.25, atol=1e-15)
+    np.testing.assert_allclose(end_v, 0.0, atol=1e-12)
+    np.testing.assert_allclose(end_a, 0.0, atol=1e-12)
+    t = np.linspace(0.0, 0.5, 501)
+    _, v, _ = stop.sample(t)
+    assert np.all(v[:, 0] >= -1e-12) and np.all(v[:, 1] <= 1e-12)  # no reversal, no overshoot
+    assert np.all(np.diff(np.abs(v[:, 0])) <= 1e-12)  # the speed only decreases
+    # Hermite quintic from (q, v, 0) to (q + vT/2, 0, 0), solved by hand: q = q0 + vT (s - s^3 + s^4 / 2),
+    # v(t) = v (1 - s)^2 (1 + 2 s), s = t / T: the speed falls monotonically to 0.
+    s = t / 0.5
+    np.testing.assert_allclose(v[:, 0], 0.8 * (1 - s) ** 2 * (1 + 2 * s), atol=1e-12)
+    np.testing.assert_allclose(stop.sample(t)[0][:, 0], 0.3 + 0.8 * 0.5 * (s - s**3 + s**4 / 2), atol=1e-12)
+    clipped = stop_segment(q, dq, ddq, 0.5, limits=[[-1.0, 0.4], [-2.0, 1.0], [0.0, 2.5]])
+    assert clipped.positions[1][0] == pytest.approx(0.4)
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (([0.0, np.nan, 1.0], [0, 0, 0], [0, 0, 0], 0.5), "stop position must be finite"),
+        (([0.0, 0.0, 1.0], [0, 0], [0, 0, 0], 0.5), r"stop velocity must have shape \(3,\)"),
+        (([0.0, 0.0, 1.0], [0, 0, 0], [0, 0, 0], 0.0), "stop_s must be positive"),
+        (([0.0, 0.0, 1.0], [0, 0, 0], [0, 0, 0], np.inf), "stop_s must be finite"),
+    ],
+)
+def test_stop_segment_rejects_bad_input(args, match):
+    with pytest.raises(SequencerError, match=match):
+        stop_segment(*args)
+
+
+def test_stop_starts_at_the_controller_reference_extrapolated_to_now():
+    run = TaskRun(DRINKING, T0)
+    to_mouth = next(p for p in DRINKING.phases if p.name == "to_mouth")
+    stamp = T0 + to_mouth.start_s + 0.4 * to_mouth.duration_s
+    whole = DRINKING.trajectory(T0)
+    q, dq, _ = whole.sample(stamp)
+    now = stamp + 0.02  # the controller state is 20 ms old
+    stop = run.stop(now, reference=(stamp, q, dq), stop_s=0.5)
+    q_now, dq_now, ddq_now = whole.sample(now)
+    # The controller follows the plan: carried forward along it, the stop starts at the
+    # plan's state at now, whatever the age of the state.
+    np.testing.assert_allclose(stop.positions[0], q_now, atol=1e-12)
+    np.testing.assert_allclose(stop.velocities[0], dq_now, atol=1e-12)
+    np.testing.assert_allclose(stop.accelerations[0], ddq_now, atol=1e-12)
+    assert run.pending == 0 and run.due(run.end_time) == []  # nothing else is sent after a stop
+    # A small offset from the plan (a lagging controller) is kept.
+    lag = TaskRun(DRINKING, T0).stop(now, reference=(stamp, q + 0.004, dq - 0.01))
+    np.testing.assert_allclose(lag.positions[0], q_now + 0.004, atol=1e-12)
+    np.testing.assert_allclose(lag.velocities[0], dq_now - 0.01, atol=1e-12)
+    # A reference that is not the plan's (the controller follows something else): linear, no acceleration.
+    other = TaskRun(DRINKING, T0)
+    off = q + 0.1
+    stop = other.stop(now, reference=(stamp, off, dq))
+    np.testing.assert_allclose(stop.positions[0], off + dq * 0.02, atol=1e-15)
+    np.testing.assert_allclose(stop.accelerations[0], 0.0)
+    # A stale reference is extrapolated by at most MAX_REFERENCE_AGE_S.
+    stale = TaskRun(DRINKING, T0).stop(stamp + 5.0, reference=(stamp, off, dq))
+    np.testing.assert_allclose(stale.positions[0], off + dq * MAX_REFERENCE_AGE_S, atol=1e-15)
+    # Without a controller reference the plan's own state at now is used.
+    plan_stop = TaskRun(DRINKING, T0).stop(now)
+    np.testing.assert_allclose(plan_stop.positions[0], q_now, atol=1e-15)
+    np.testing.assert_allclose(plan_stop.velocities[0], dq_now, atol=1e-15)
+
+
+def test_rmse_is_over_the_samples_inside_the_task_in_actuated_order():
+    run = TaskRun(DRINKING, T0)
+    rng = np.random.default_rng(7)
+    stamps = np.linspace(T0 - 1.0, run.end_time + 1.0, 900)
+    errors = rng.normal(0.0, [0.01, 0.02, 0.03], (stamps.size, 3))
+    order = ["elbow_flexion", "shoulder_abduction", "shoulder_flexion"]
+    perm = [ACTUATED_JOINTS.index(j) for j in order]
+    accepted = [run.add_error_sample(t, e[perm], order) for t, e in zip(stamps, errors, strict=True)]
+    inside = (stamps >= T0) & (stamps <= run.end_time)
+    assert accepted == inside.tolist()
+    assert run.samples == int(inside.sum())
+    np.testing.assert_allclose(run.rmse(), np.sqrt(np.mean(errors[inside] ** 2, axis=0)), rtol=1e-12)
+    np.testing.assert_allclose(run.max_error(), np.max(np.abs(errors[inside]), axis=0), rtol=1e-12)
+    before = run.rmse()
+    assert not run.add_error_sample(T0 + 1.0, [np.nan, 0.0, 0.0])
+    assert not run.add_error_sample(T0 + 1.0, [1.0, 1.0])
+    assert not run.add_error_sample(T0 + 1.0, [1.0, 1.0, 1.0], ["a", "b", "c"])
+    assert not run.add_error_sample(np.nan, [1.0, 1.0, 1.0])
+    np.testing.assert_array_equal(run.rmse(), before)
+    assert np.all(np.isnan(TaskRun(DRINKING, T0).rmse()))
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"t0": np.nan}, "t0 must be finite"),
+        ({"lookahead_s": -0.1}, "lookahead_s must be >= 0"),
+        ({"approach_s": 0.0}, "approach_s must be positive"),
+    ],
+)
+def test_a_run_rejects_bad_parameters(kwargs, match):
+    with pytest.raises(SequencerError, match=match):
+        TaskRun(DRINKING, **{"t0": T0, **kwargs})
+
+
+def test_due_rejects_a_non_finite_clock():
+    run = TaskRun(DRINKING, T0)
+    with pytest.raises(SequencerError, match="now must be finite"):
+        run.due(float("nan"))
+    assert run.pending == len(list(DRINKING.segments())) + len(DRINKING.glove_events)
+
+
+def test_find_task_prefers_the_users_copy(tmp_path):
+    assert find_task("drinking", tmp_path) == task_path("drinking")
+    assert find_task("drinking", "") == task_path("drinking")
+    copy = tmp_path / "drinking.yaml"
+    copy.write_text(task_path("drinking").read_text())
+    (tmp_path / "mine.yaml").write_text(task_path("eating").read_text())
+    assert find_task("drinking", tmp_path) == copy
+    assert find_task("mine", tmp_path) == tmp_path / "mine.yaml"
+    assert find_task(str(copy), None) == copy
+    assert available_tasks(tmp_path) == ["drinking", "eating", "mine"]
+    with pytest.raises(TaskError, match="unknown task 'nope'; available tasks: drinking, eating, mine"):
+        find_task("nope", tmp_path)
+    with pytest.raises(TaskError, match="empty task name"):
+        find_task("  ", tmp_path)
+    with pytest.raises(TaskError, match="task file not found"):
+        find_task(tmp_path / "absent.yaml")
