@@ -24,7 +24,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
-        *share_files("config", "launch"),
+        *share_files("config", "launch", "web"),
     ],
     install_requires=["setuptools"],
     zip_safe=True,
@@ -35,6 +35,8 @@ setup(
     entry_points={
         "console_scripts": [
             "exo = exo_bringup.cli:main",
+            "recorder = exo_bringup.recorder_node:main",
+            "operator_console = exo_bringup.console_node:main",
         ],
     },
 )

@@ -33,6 +33,9 @@ setup(
     description=(here / "package.xml").read_text().split("<description>")[1].split("</description>")[0],
     license="Apache-2.0",
     entry_points={
-        "console_scripts": [],
+        "console_scripts": [
+            "serial_bridge = exo_hw_bridge.bridge_node:main",
+            "emulated_device = exo_hw_bridge.emulated_device:main",
+        ],
     },
 )

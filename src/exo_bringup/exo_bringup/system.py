@@ -151,6 +151,10 @@ def system_nodes(options: SystemOptions) -> list:
                 "controller": options.controller,
                 "gravity": options.gravity,
                 "control_period_s": options.control_period_s,
+                # In lockstep sim time stands still while a process is stalled, so a
+                # wall-clock stall is no physical hazard: the watchdog only has to catch a
+                # dead simulator (1 s). On hardware and in real time it stays 0.1 s.
+                "watchdog_timeout_s": 1.0 if (options.hardware == "sim" and options.mode == "lockstep") else 0.1,
                 **user,
             },
         )

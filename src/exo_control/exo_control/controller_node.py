@@ -12,8 +12,13 @@ Interfaces (docs/interfaces.md):
   srv  /exo/controller/reset    std_srvs/srv/Trigger          release; re-base on the measured pose
 
 All mathematics is exo_control.controller.JointController (ROS-free), the same object the
-offline experiment runner uses. The watchdog runs on the steady (wall) clock: sim time stops
-when the simulator stops, so it cannot tell that states stopped arriving.
+offline experiment runner uses; trajectory messages become references through
+exo_control.reference.segment_from_points, as in the offline runner. The watchdog runs on
+the steady (wall) clock: sim time stops when the simulator stops, so it cannot tell that
+states stopped arriving.
+
+The parameters `controller` and `gravity` always show the active mode: a switch through
+/exo/controller/set_mode updates them too.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParam
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool
@@ -36,11 +42,11 @@ from trajectory_msgs.msg import JointTrajectory
 
 from exo_control.controller import ControllerInputError, JointController, ModeError
 from exo_control.gains import GainError, load_gains
-from exo_control.reference import ReferenceQueue
+from exo_control.reference import ReferenceQueue, ReferenceQueueError, segment_from_points
 from exo_msgs.msg import ControllerState, JointCommand
 from exo_msgs.srv import SetControlMode
 from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
-from exo_planning.trajectory import JointTrajectorySpline, TrajectoryError
+from exo_planning.trajectory import TrajectoryError
 
 #: ROS parameter name of each gain: <joint>.<gain> (lambda is a Python keyword, so the
 #: law's argument is called lam; the parameter keeps the paper's name).
@@ -222,7 +228,7 @@ class JointControllerNode(Node):
     def _on_trajectory(self, msg: JointTrajectory):
         try:
             segment, start_now = self._segment_from_msg(msg)
-        except (TrajectoryError, ValueError) as exc:
+        except (TrajectoryError, ReferenceQueueError, ValueError) as exc:
             self.get_logger().error(f"trajectory rejected: {exc}")
             return
         if self._reference is None:
@@ -237,20 +243,25 @@ class JointControllerNode(Node):
         if not msg.points:
             raise ValueError("no points")
         order = [names.index(j) for j in ACTUATED_JOINTS]
-        times, q, dq, ddq = [], [], [], []
+        times_ns, q, dq, ddq = [], [], [], []
         for i, point in enumerate(msg.points):
             if len(point.positions) != len(names):
                 raise ValueError(f"point {i}: {len(point.positions)} positions for {len(names)} joints")
-            times.append(point.time_from_start.sec + point.time_from_start.nanosec * 1e-9)
+            for field in ("velocities", "accelerations"):
+                if len(getattr(point, field)) not in (0, len(names)):
+                    raise ValueError(f"point {i}: {len(getattr(point, field))} {field} for {len(names)} joints")
+            times_ns.append(point.time_from_start.sec * 1_000_000_000 + point.time_from_start.nanosec)
             q.append([point.positions[k] for k in order])
-            dq.append([point.velocities[k] for k in order] if len(point.velocities) == len(names) else [0.0] * 3)
-            ddq.append([point.accelerations[k] for k in order] if len(point.accelerations) == len(names) else [0.0] * 3)
-        start = stamp_seconds(msg.header.stamp)
-        lower, upper = self._model.position_limits_rad[:, 0], self._model.position_limits_rad[:, 1]
+            dq.append([point.velocities[k] for k in order] if len(point.velocities) else [0.0] * 3)
+            ddq.append([point.accelerations[k] for k in order] if len(point.accelerations) else [0.0] * 3)
         positions = np.asarray(q, dtype=float)
+        if not np.all(np.isfinite(positions)):
+            raise ValueError("a point has a non-finite position")
+        lower, upper = self._model.position_limits_rad[:, 0], self._model.position_limits_rad[:, 1]
         if np.any(positions < lower) or np.any(positions > upper):
             raise ValueError("a point lies outside the joint position limits")
-        return JointTrajectorySpline(times, positions, dq, ddq, start_time_s=start), start == 0.0
+        stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        return segment_from_points(stamp_ns, times_ns, positions, dq, ddq), stamp_ns == 0
 
     # --- modes, gains, e-stop -------------------------------------------------------------
     def _on_set_mode(self, request, response):
@@ -265,7 +276,16 @@ class JointControllerNode(Node):
             self.get_logger().warning(f"set_mode refused: {exc}")
         response.controller = self._controller.controller
         response.gravity = self._controller.gravity_mode
+        if response.accepted:
+            self._sync_mode_parameters()
         return response
+
+    def _sync_mode_parameters(self) -> None:
+        """Make the controller/gravity parameters show the active mode (no-op in the callback)."""
+        wanted = {"controller": self._controller.controller, "gravity": self._controller.gravity_mode}
+        changed = [Parameter(k, value=v) for k, v in wanted.items() if self.get_parameter(k).value != v]
+        if changed:
+            self.set_parameters(changed)
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         gains = self._controller.gains
@@ -305,11 +325,11 @@ class JointControllerNode(Node):
         return response
 
     def _on_reset(self, request, response):
+        # The controller re-bases at the next state: it tells the ReferenceQueue to hold the
+        # measured (last finite) pose, dropping queued segments. (Holding last_output.position
+        # here, as before, raised and killed the node when the last state had a NaN in it.)
         before = self._controller.status.state
         self._controller.reset()
-        if self._reference is not None and self._last_stamp is not None:
-            # Forget queued segments; the controller re-bases on the measured pose.
-            self._reference.hold(self._controller.last_output.position)
         response.success = True
         response.message = f"reset from {before}: holding the measured pose"
         self.get_logger().info(response.message)

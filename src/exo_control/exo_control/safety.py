@@ -48,6 +48,7 @@ _COUNTERS = (
     "velocity_trips",
     "watchdog_trips",
     "watchdog_recoveries",
+    "watchdog_recoveries_without_rebase",
     "estops",
     "resets",
     "saturated_steps",
@@ -231,6 +232,7 @@ class SafetySupervisor:
         dq = self._check_shape("dq", dq)
         self._counters["states"] += 1
         t = float(t)
+        previous = self._last_state_time
         if np.isfinite(t):
             self._last_state_time = t
         watchdog = self._state == WATCHDOG
@@ -239,7 +241,15 @@ class SafetySupervisor:
             self._reasons = np.where(watchdog, "", self._reasons)
             self._hold_pose = np.where(watchdog[..., None], np.nan, self._hold_pose)
             self._counters["watchdog_recoveries"] += 1
-            self._rebase = True
+            # Re-base only when the plant's own clock moved on by more than the timeout
+            # while no state arrived (hardware: stamps are wall time). A lockstep simulator
+            # stands still while a process stalls: its next stamp follows the last one, the
+            # arm did not move unsupervised, and the reference stays.
+            gap = t - previous if previous is not None and np.isfinite(t) else np.inf
+            if gap > self._timeout:
+                self._rebase = True
+            else:
+                self._counters["watchdog_recoveries_without_rebase"] += 1
         if np.isfinite(q).all() and np.isfinite(dq).all():  # the common case, cheaply
             self._last_q = q.copy()
             self._last_dq = dq.copy()

@@ -75,16 +75,29 @@ from exo_sim.simulator import ExoSimulator, SimulatorError, load_sim_config
 
 MODES = ("lockstep", "realtime")
 GLOVE_STATE_PERIOD_S = 0.1
-#: realtime: most steps one late timer tick takes to catch up with the wall clock (40 ms at
-#: 2 ms): enough for scheduling hiccups of a loaded machine, small enough that a stalled
-#: process does not flood the controller with a burst of states.
-MAX_CATCH_UP_STEPS = 20
+#: realtime: most steps one late timer tick takes to catch up with the wall clock (0.1 s at
+#: 2 ms): enough for the scheduling stalls of a loaded machine (seen: 40-100 ms on 2 shared
+#: cores), small enough that a suspended process does not flood the controller with states.
+MAX_CATCH_UP_STEPS = 50
 #: Least wall time between two log lines of the same kind of rejected command, s.
 REJECT_LOG_PERIOD_S = 1.0
 
 
 def stamp_ns(stamp) -> int:
     return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def per_joint(names, values, what: str) -> np.ndarray:
+    """values (one per name; empty names = ACTUATED_JOINTS order) in ACTUATED_JOINTS order.
+
+    ValueError with the reason for unknown, missing or repeated names or a wrong count.
+    """
+    names = list(names) or list(ACTUATED_JOINTS)
+    if sorted(names) != sorted(ACTUATED_JOINTS):
+        raise ValueError(f"{what}: joint names {names} are not {list(ACTUATED_JOINTS)}")
+    if len(values) != len(names):
+        raise ValueError(f"{what}: {len(values)} values for {len(names)} joints")
+    return np.array([values[names.index(j)] for j in ACTUATED_JOINTS], dtype=float)
 
 
 class SimNode(Node):
@@ -394,16 +407,15 @@ class SimNode(Node):
     # --- services ---------------------------------------------------------------------------
     def _on_reset(self, request, response):
         try:
-            if request.position:
-                names = list(request.name) or list(ACTUATED_JOINTS)
-                pose = np.array([request.position[names.index(j)] for j in ACTUATED_JOINTS], dtype=float)
+            if len(request.position):
+                pose = per_joint(request.name, request.position, "position")
             else:
                 pose = self._initial_pose
             # Running: the reset state is the next sample (t + T_s), so stamps strictly increase.
             published = self._wall_start is not None
             t0 = self._sim.time_s + (self._period if published else 0.0)
             self._measurement = self._reset(pose, t0=t0)
-        except (ValueError, IndexError, SimulatorError) as exc:
+        except (ValueError, SimulatorError) as exc:
             response.success, response.message = False, f"reset refused: {exc}"
             return response
         # At rest with zero torque; a command computed before the reset is stale from now on.
@@ -419,27 +431,21 @@ class SimNode(Node):
     def _on_set_payload(self, request, response):
         try:
             if request.attach_now:
-                self._sim.set_payload(request.mass)
+                self._sim.set_payload(request.mass)  # in the hand now (0 empties it)
             else:
-                mass = float(request.mass)
-                if not (np.isfinite(mass) and mass >= 0.0):
-                    raise ValueError(f"payload mass must be finite and >= 0 kg, got {request.mass}")
-                bottle = self._sim.bottle  # the bottle the glove will pick up next
-                bottle.full_mass_kg[:] = mass
-                bottle.mass_kg[:] = np.where(bottle.held, bottle.mass_kg, mass)
+                self._sim.set_bottle_mass(request.mass)  # the bottle the glove picks up next
             response.success, response.message = True, f"payload {request.mass} kg"
-        except (ValueError, AttributeError, SimulatorError) as exc:
-            response.success, response.message = False, str(exc)
+        except (ValueError, SimulatorError) as exc:
+            response.success, response.message = False, f"payload refused: {exc}"
         return response
 
     def _on_disturbance(self, request, response):
         try:
-            names = list(request.name) or list(ACTUATED_JOINTS)
-            torque = np.array([request.torque[names.index(j)] for j in ACTUATED_JOINTS], dtype=float)
+            torque = per_joint(request.name, request.torque, "torque")
             self._sim.inject_disturbance(torque, request.duration)
             response.success, response.message = True, f"{torque.tolist()} N m for {request.duration} s"
-        except (ValueError, IndexError, SimulatorError) as exc:
-            response.success, response.message = False, str(exc)
+        except (ValueError, SimulatorError) as exc:
+            response.success, response.message = False, f"disturbance refused: {exc}"
         return response
 
     # --- diagnostics ------------------------------------------------------------------------
