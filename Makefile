@@ -14,9 +14,9 @@ SYSTEM_ROS := $(wildcard /opt/ros/jazzy/setup.bash)
 ENV := source $(ROOT)/tools/env.sh
 PKG_SOURCES := $(shell find src -type f \( -name '*.py' -o -name '*.msg' -o -name '*.srv' -o -name '*.action' -o -name '*.xml' -o -name '*.txt' -o -name '*.yaml' -o -name '*.cfg' -o -name '*.json' -o -name '*.md' \) -not -path '*/__pycache__/*' 2>/dev/null)
 
-.PHONY: setup build test lint format demo freeze clean firmware bench
+.PHONY: setup build test lint format demo freeze clean firmware-tools browser bench
 
-setup: $(VENV)/.deps-installed install/.built firmware-tools
+setup: $(VENV)/.deps-installed install/.built firmware-tools browser
 
 $(VENV)/bin/python:
 ifeq ($(SYSTEM_ROS),)
@@ -47,6 +47,13 @@ firmware-tools:
 	@command -v arm-none-eabi-gcc >/dev/null || { \
 	  echo "installing gcc-arm-none-eabi (Debian) for the firmware cross-build"; \
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq gcc-arm-none-eabi libnewlib-arm-none-eabi >/dev/null; }
+
+# Debian's chromium for the operator console's browser tests (driven by the playwright
+# package with executable_path=/usr/bin/chromium; `playwright install` is never run).
+browser:
+	@command -v chromium >/dev/null || { \
+	  echo "installing chromium (Debian) for the browser tests"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; }
 
 lint: $(VENV)/.deps-installed
 	$(VENV)/bin/ruff check src test tools bench

@@ -100,7 +100,7 @@ def test_bag_opens_in_rosbags_with_the_metadata_counts(main_job):
     assert counts["/exo/task/status"] > 0 and counts["/exo/trajectory"] >= 4
     metadata = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     assert metadata["storage_identifier"] == "mcap"
-    listed = {t["topic_metadata"]["name"]: t["message_count"] for t in metadata["topics_with_message_counts"]}
+    listed = {t["topic_metadata"]["name"]: t["message_count"] for t in metadata["topics_with_message_count"]}
     for topic, n in counts.items():
         assert listed[topic] == n, topic
     assert metadata["message_count"] == sum(counts.values())

@@ -17,7 +17,7 @@ import pytest
 pytestmark = pytest.mark.ros
 
 SEED = 5
-TIME_SCALE = 0.05  # the drinking task in 3.4 s of sim time
+TIME_SCALE = 0.1  # the drinking task in 6.8 s of sim time (0.05 trips the 2.5 rad/s elbow limit)
 FIELDS = ("reference_position", "position", "error", "sliding_surface", "gravity_torque", "effort")
 
 

@@ -20,6 +20,9 @@
   <exec_depend>exo_control</exec_depend>
   <exec_depend>exo_sim</exec_depend>
   <exec_depend>exo_hw_bridge</exec_depend>
+  <exec_depend>action_msgs</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
+  <exec_depend>python3-websockets</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>

@@ -20,8 +20,9 @@ Per bag (analyze_bag), from /exo/controller_state and /exo/task/status:
   5 Hz; chattering of a switching controller at a control rate of hundreds of Hz lies above.
 - phases: from /exo/task/status. A phase starts at the stamp of the first status reporting it
   (state "running") and ends at the stamp of the first status reporting anything else, so
-  boundaries are known to one status period (the sequencer publishes at 10-50 Hz). The task
-  window is the union of the running phases; a bag without task status is analysed whole.
+  inner boundaries are known to one status period (the sequencer publishes at 10 Hz). The
+  task window itself is exact: [stamp - elapsed, + duration] of the running statuses (see
+  task_window). A bag without task status is analysed whole.
 - time is header.stamp (the stamp of the joint state each cycle answered, sim time in
   simulation), not the recorder's receive time.
 
@@ -42,7 +43,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -174,6 +175,23 @@ def phase_segments(status) -> list[PhaseSegment]:
     return segments
 
 
+def task_window(status, segments) -> tuple:
+    """(t0, t0 + duration) of the task, s: exact, not to one status period.
+
+    Every running TaskStatus carries its stamp and the task time `elapsed` on the same clock,
+    so t0 = stamp - elapsed (the median over the running statuses, against rounding); the
+    task ends `duration` later. A task that ended early (canceled, aborted) ends at its last
+    running status.
+    """
+    running = status.state == "running"
+    t0 = float(np.median(status.t[running] - status.elapsed[running]))
+    end = t0 + float(status.duration[running][-1])
+    final = str(status.state[-1])
+    if final != "succeeded":
+        end = min(end, segments[-1].t_end)
+    return t0, end
+
+
 def _mask(t, segment: PhaseSegment, last: bool) -> np.ndarray:
     upper = t <= segment.t_end if last else t < segment.t_end
     return (t >= segment.t_start) & upper
@@ -286,7 +304,10 @@ def load_series(path) -> BagSeries:
     error, source = tracking_error(states)
     segments = phase_segments(status) if len(status) else []
     if segments:
-        window = (segments[0].t_start, segments[-1].t_end)
+        window = task_window(status, segments)
+        # The first phase starts at task time zero and the last one ends with the task.
+        segments[0] = replace(segments[0], t_start=window[0])
+        segments[-1] = replace(segments[-1], t_end=max(segments[-1].t_end, window[1]))
         window_source = "task_status"
     else:
         window = (float(states.t[0]), float(states.t[-1]))

@@ -109,6 +109,22 @@ def _print_progress(status, last_phase: str) -> None:
         print(f"  t = {status.elapsed:6.2f} s  {100 * status.progress:5.1f} %  phase {status.phase}", flush=True)
 
 
+#: Topics that exist from the start and must be recorded from the first control cycle on.
+RECORDED_FROM_START = ("/joint_states", "/exo/joint_commands", "/exo/controller_state", "/exo/trajectory", "/clock")
+
+
+def _recorder_ready(node, options) -> bool:
+    """True when recording is off, or the recorder subscribes to every topic that must be
+    recorded from the first cycle (it discovers topics by polling the graph)."""
+    if not options.record:
+        return True
+    try:
+        subscribed = {name for name, _ in node.get_subscriber_names_and_types_by_node("recorder", "/")}
+    except Exception:  # the recorder is not in the graph yet
+        return False
+    return set(RECORDED_FROM_START) <= subscribed
+
+
 def run_task(args) -> int:
     """`exo run`: the whole system on one ADL task; returns the process exit code."""
     out = Path(args.out) if args.out else default_out_dir(args.task)
@@ -165,7 +181,7 @@ def run_task(args) -> int:
         while True:
             supervisor.check()
             names = set(node.get_node_names())
-            if expected <= names and node.count_subscribers("/joint_states") >= 1:
+            if expected <= names and node.count_subscribers("/joint_states") >= 1 and _recorder_ready(node, options):
                 break
             if time.monotonic() > deadline:
                 raise ProcessDied(

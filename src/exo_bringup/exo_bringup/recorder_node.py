@@ -35,6 +35,7 @@ from datetime import datetime
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -178,8 +179,11 @@ class Recorder(Node):
         self._pre_clock: list = []
         self._reported_error = False
         self._diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self._discovery_timer = self.create_timer(discovery_period, self._discover)
-        self._diagnostics_timer = self.create_timer(1.0, self._publish_diagnostics)
+        # Steady clock: with use_sim_time the node clock stands still until /clock moves
+        # (exo run keeps the simulator paused until the recorder has subscribed).
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._discovery_timer = self.create_timer(discovery_period, self._discover, clock=steady)
+        self._diagnostics_timer = self.create_timer(1.0, self._publish_diagnostics, clock=steady)
 
     # -- discovery ---------------------------------------------------------------------------
 

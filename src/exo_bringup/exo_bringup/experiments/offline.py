@@ -16,6 +16,17 @@ Trials are batched (B = number of seeds): one vectorised controller and one vect
 plant whose trial i has the random parameters that `exo run --seed seeds[i]` draws, so a
 number measured here is a number of the real stack (test_offline_matches_ros checks it).
 
+Per-trial methods (Table III in one batch): gravity may be a sequence of one mode per trial
+and trial_gains {name: (B, 3)} overrides gains per trial (exo_control.controller); trials
+(stacked exo_sim.realism.TrialParameters) replaces the per-seed draws (the calibration
+search runs several uncertainty settings side by side).
+
+Speed: the reference is tabulated once for every control instant (TabulatedReference: the
+same JointTrajectorySpline.sample arithmetic, evaluated over all instants at once, equal
+to ReferenceQueue.sample bit for bit, tested); per step the runner still calls
+controller.compute once with the measured state, applies the due glove commands and steps
+the simulator, as the ROS nodes do.
+
 Units: s, rad, rad/s, N m.
 """
 
@@ -83,6 +94,56 @@ class OfflineResult:
         return np.sum(np.abs(np.diff(effort, axis=0)), axis=0) / duration
 
 
+class TabulatedReference:
+    """A ReferenceQueue's samples precomputed at known instants (offline speed-up).
+
+    hold_position (3,) rad and segments (in the order the sequencer sends them, start times
+    strictly increasing) are what the controller node's ReferenceQueue would hold; times_s
+    are the instants (s, increasing) at which the controller will sample it. sample(t)
+    returns the tabulated (q, dq, ddq) when t is the next expected instant and asks an
+    identical ReferenceQueue otherwise; hold() drops the table and holds through that queue
+    (a re-base), so the semantics are the queue's. Before the first segment the hold pose
+    is returned, from a segment's start on its own sample(): each segment is evaluated at
+    all its instants at once with its vectorised sample(), the same polynomial per element
+    as a scalar call (test_tabulated_reference_equals_the_queue_every_step).
+    """
+
+    def __init__(self, hold_position, segments, times_s):
+        segments = list(segments)
+        starts = np.array([float(seg.start_time_s) for seg in segments])
+        if np.any(np.diff(starts) <= 0.0):
+            raise ValueError("TabulatedReference: segment start times must increase strictly")
+        self._queue = ReferenceQueue(hold_position)
+        for seg in segments:
+            self._queue.add(seg)
+        hold = np.array(hold_position, dtype=float)
+        times = np.asarray(times_s, dtype=float)
+        q = np.tile(hold, (times.size, 1))
+        dq = np.zeros((times.size, hold.size))
+        ddq = np.zeros((times.size, hold.size))
+        index = np.searchsorted(starts, times, side="right") - 1  # the queue's bisect_right - 1
+        for i, segment in enumerate(segments):
+            active = index == i
+            if active.any():
+                q[active], dq[active], ddq[active] = segment.sample(times[active])
+        self._times = times
+        self._rows = (q, dq, ddq)
+        self._cursor = 0
+        self._active = True
+
+    def sample(self, t: float):
+        k = self._cursor
+        if self._active and k < self._times.size and self._times[k] == t:
+            self._cursor = k + 1
+            q, dq, ddq = self._rows
+            return q[k], dq[k], ddq[k]
+        return self._queue.sample(t)
+
+    def hold(self, position) -> None:
+        self._active = False
+        self._queue.hold(position)
+
+
 def trial_parameters(uncertainty, seeds):
     """Stacked TrialParameters; trial i is what a single run with seed seeds[i] draws."""
     return stack_trials(
@@ -104,12 +165,21 @@ def run_task_offline(
     uncertainty=None,
     model=None,
     gains=None,
-    record: bool = True,
+    record=True,
     progress=None,
+    trial_gains=None,
+    trials=None,
+    tabulate_reference: bool = True,
 ) -> OfflineResult:
     """Run `task` for every seed at once; returns the recorded ControllerState arrays.
 
     progress: optional callable(fraction) called about every 1 % of the task.
+    record: True (every RECORDED field), False (none) or a sequence of field names (e.g.
+    ("error",), enough for rmse()). gravity: a mode, or a sequence of one mode per trial. trial_gains: {name: (B, 3)}
+    per-trial gain overrides (JointController). trials: stacked TrialParameters of B trials
+    to use instead of the draws of `seeds` (which then only label the trials).
+    tabulate_reference: sample the reference through TabulatedReference (same numbers,
+    faster); False samples the ReferenceQueue itself every step, as the node does.
     """
     from dataclasses import replace
 
@@ -120,21 +190,40 @@ def run_task_offline(
     sim_config, default_uncertainty = load_sim_config()
     sim_config = replace(sim_config, control_period_s=control_period_s)
     uncertainty = uncertainty if uncertainty is not None else default_uncertainty
+    if trials is None:
+        trials = trial_parameters(uncertainty, seeds)
+    elif trials.batch_size != batch:
+        raise ValueError(f"trials: batch size {trials.batch_size} differs from the {batch} seeds")
     sim = ExoSimulator(model, uncertainty, sim_config, n_trials=batch, seed=seeds[0])
-    measurement = sim.reset(loaded.initial_pose, seed=seeds[0], trials=trial_parameters(uncertainty, seeds))
+    measurement = sim.reset(loaded.initial_pose, seed=seeds[0], trials=trials)
     apply_scene(sim, task_scene(loaded))
 
     gains = gains if gains is not None else load_gains()
     gains = replace(gains, sampling_time_s=control_period_s)
-    ctrl = JointController(model, gains, controller=controller, gravity=gravity, batch_shape=(batch,))
+    if not isinstance(gravity, str):
+        gravity = tuple(gravity)
+    ctrl = JointController(
+        model, gains, controller=controller, gravity=gravity, batch_shape=(batch,), trial_gains=trial_gains
+    )
     from exo_planning.sequencer import TaskRun
 
     run = TaskRun(loaded, 0.0)
     reference = None
     gloves = GloveSchedule()
     steps = int(round(loaded.duration_s / control_period_s)) + 1
+    # The instants the controller will see: sim time t0 + k T_s through the ns round trip.
+    instants = [ros_time(sim.time_s + k * control_period_s) for k in range(steps)]
     times = np.empty(steps)
-    fields = {name: np.empty((steps, batch, 3)) for name in RECORDED} if record else {}
+    if record is True:
+        names = RECORDED
+    elif not record:
+        names = ()
+    else:
+        names = tuple(record)
+        unknown = set(names) - set(RECORDED)
+        if unknown:
+            raise ValueError(f"record: unknown fields {sorted(unknown)}; choose from {', '.join(RECORDED)}")
+    fields = {name: np.empty((steps, batch, 3)) for name in names}
     payload = np.empty((steps, batch))
     every = max(1, steps // 100)
     for k in range(steps):
@@ -148,15 +237,18 @@ def run_task_offline(
             first = measurement.position_rad
             if not np.all(first == first[0]):
                 raise ValueError("trials must start from the same measured pose")
-            reference = ReferenceQueue(first[0])
-            for item in _trajectories(loaded):
-                reference.add(item)
+            segments = list(_trajectories(loaded))
+            if tabulate_reference:
+                reference = TabulatedReference(first[0], segments, instants)
+            else:
+                reference = ReferenceQueue(first[0])
+                for item in segments:
+                    reference.add(item)
             ctrl.set_reference(reference)
         out = ctrl.compute(t, measurement.position_rad, measurement.velocity_rad_s)
         times[k] = t
-        if record:
-            for name in RECORDED:
-                fields[name][k] = getattr(out, name)
+        for name in names:
+            fields[name][k] = getattr(out, name)
         payload[k] = sim.payload_kg
         if k == steps - 1:
             break
@@ -179,4 +271,4 @@ def _trajectories(task):
             yield segment_from_points(*spline_points_ns(item.trajectory))
 
 
-__all__ = ["ACTUATED_JOINTS", "OfflineResult", "run_task_offline", "ros_time"]
+__all__ = ["ACTUATED_JOINTS", "OfflineResult", "TabulatedReference", "run_task_offline", "ros_time"]
