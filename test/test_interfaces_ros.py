@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
+
 from rosutil import Process, spin_until
 
 pytestmark = pytest.mark.ros
