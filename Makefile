@@ -66,8 +66,10 @@ format: $(VENV)/.deps-installed
 test: setup
 	$(ENV) && tools/run_tests.sh
 
+# The main job (full length, 68 s of sim time); each run replaces runs/drinking.
 demo: setup
-	$(ENV) && exo run drinking --controller fsmc --gravity partial --out runs/drinking
+	rm -rf runs/drinking
+	$(ENV) && exo run drinking --controller fsmc --gravity partial --seed 0 --out runs/drinking
 
 freeze:
 	$(PY) -m pip freeze --exclude-editable | sed '/ @ file/d' > requirements/constraints.txt.new
