@@ -225,13 +225,15 @@ class SerialTransport:
         While the port is not open this just sleeps timeout_s (so a reader loop does not spin)
         and returns False; a port error marks the link LOST.
         """
-        if self.state is not LinkState.OPEN:
+        handle = self._serial  # another thread may close the port meanwhile (send() failing)
+        if self.state is not LinkState.OPEN or handle is None:
             time.sleep(max(0.0, timeout_s))
             return False
         try:
-            ready, _, _ = select.select([self._serial.fileno()], [], [], max(0.0, timeout_s))
+            ready, _, _ = select.select([handle.fileno()], [], [], max(0.0, timeout_s))
         except (OSError, ValueError, serial.SerialException) as exc:
-            self._lost("select", exc)
+            if handle is self._serial and self.state is LinkState.OPEN:  # not already handled elsewhere
+                self._lost("select", exc)
             return False
         return bool(ready)
 

@@ -1,0 +1,349 @@
+"""Serial bridge node: the exoskeleton's Arduino Due (or the emulated device) as ROS topics.
+
+Interfaces (docs/interfaces.md; behaviour in README.md "Bridge node" and bridge_core.py):
+  pub  /joint_states         sensor_msgs/JointState   the three actuated joints: position rad,
+                                                      velocity rad/s, effort N m (applied driver
+                                                      command); stamp = sample time (device clock
+                                                      mapped to the node's clock)
+  pub  /exo/glove/state      exo_msgs/GloveState      on every device GLOVE_STATE (switch, 10 Hz)
+  pub  /exo/estop            std_msgs/Bool            true when the device e-stopped or faulted
+  pub  /diagnostics          diagnostic_msgs/DiagnosticArray  link health
+  sub  /exo/joint_commands   exo_msgs/JointCommand    effort N m -> TORQUE_CMD driver counts
+  sub  /exo/glove/command    exo_msgs/GloveCommand    OPEN/CLOSE -> GLOVE_CMD at its stamp
+  sub  /exo/estop            std_msgs/Bool            true -> device ESTOP (latched)
+  srv  /exo/bridge/reset     std_srvs/Trigger         ESTOP_RESET: release the e-stop latch
+  srv  /exo/bridge/enable    std_srvs/Trigger         allow / request motor enable
+  srv  /exo/bridge/disable   std_srvs/Trigger         DISABLE, no automatic enable until enable
+
+Threads: a reader thread blocks on the serial port (transport.wait_readable) and publishes
+each joint state as soon as it is decoded (a timer-polled reader would add up to one timer
+period to every control cycle, doc/protocol.md section 9); the executor thread runs the
+subscriptions, services and the diagnostics timer. Both go through exo_hw_bridge.bridge_core
+.BridgeCore, which holds a lock; torque commands are written from the subscription callback
+at once.
+"""
+
+from __future__ import annotations
+
+import gc
+import sys
+import threading
+import traceback
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool
+from std_srvs.srv import Trigger
+
+from exo_hw_bridge.bridge_core import (
+    LEVEL_ERROR,
+    LEVEL_OK,
+    LEVEL_WARN,
+    LOG_ERROR,
+    LOG_WARN,
+    BridgeCore,
+    BridgeError,
+    order_efforts,
+)
+from exo_hw_bridge.calibration import CalibrationError, load_bridge_config
+from exo_hw_bridge.protocol import AckResult
+from exo_hw_bridge.transport import SerialTransport, TransportError
+from exo_msgs.msg import GloveCommand, GloveState, JointCommand
+from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
+
+#: How long a service waits for the device's ACK, s.
+SERVICE_ACK_TIMEOUT_S = 1.0
+#: Reader thread: longest wait for input before the timers (acks, enable, glove) run, s.
+READER_WAIT_S = 0.005
+_LEVELS = {LEVEL_OK: DiagnosticStatus.OK, LEVEL_WARN: DiagnosticStatus.WARN, LEVEL_ERROR: DiagnosticStatus.ERROR}
+
+
+def stamp_ns(stamp) -> int:
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def glove_msg_state(requested: bool, output: bool) -> int:
+    """GloveState.state from the device's request/output bits (the glove is on/off: no
+    closing time is known on the wire, so CLOSING/OPENING mean a switch still deferred by the
+    device's minimum switching time)."""
+    if output:
+        return GloveState.CLOSED if requested else GloveState.OPENING
+    return GloveState.CLOSING if requested else GloveState.OPEN
+
+
+class SerialBridge(Node):
+    def __init__(self):
+        super().__init__("serial_bridge")
+        d = ParameterDescriptor
+        self.declare_parameter(
+            "config", "", d(description="bridge.yaml path ('' = the package's config/bridge.yaml)", read_only=True)
+        )
+        self.declare_parameter(
+            "user", "", d(description="user profile (config/users): robot.yaml torque limits", read_only=True)
+        )
+        user = self.get_parameter("user").value or None
+        config = load_bridge_config(self.get_parameter("config").value or None, robot_model=load_robot_model(user=user))
+        link = config.link
+        self.declare_parameter(
+            "port", link.port, d(description="serial port path ('' = bridge.yaml's link.port)", read_only=True)
+        )
+        self.declare_parameter(
+            "baud",
+            link.baudrate,
+            d(
+                description="line rate, baud (nominal for USB CDC)",
+                read_only=True,
+                integer_range=[IntegerRange(from_value=1200, to_value=12_000_000, step=1)],
+            ),
+        )
+        seconds = lambda low, high: [FloatingPointRange(from_value=low, to_value=high)]  # noqa: E731
+        self.declare_parameter(
+            "stale_timeout_s",
+            link.stale_timeout_s,
+            d(
+                description="host watchdog: no joint state for this long = stale, s",
+                read_only=True,
+                floating_point_range=seconds(0.001, 10.0),
+            ),
+        )
+        self.declare_parameter(
+            "reconnect_interval_s",
+            link.reconnect_interval_s,
+            d(
+                description="time between re-open attempts of a lost port, s",
+                read_only=True,
+                floating_point_range=seconds(0.01, 60.0),
+            ),
+        )
+        self.declare_parameter(
+            "auto_enable",
+            True,
+            d(description="enable the motors when torque commands stream (else only via /exo/bridge/enable)"),
+        )
+        self.declare_parameter(
+            "command_timeout_s",
+            0.1,
+            d(
+                description="a command stream counts as live this long after the last JointCommand, s",
+                read_only=True,
+                floating_point_range=seconds(0.001, 10.0),
+            ),
+        )
+        self.declare_parameter(
+            "ack_timeout_s",
+            0.05,
+            d(
+                description="resend an acknowledged command after this long without ACK, s",
+                read_only=True,
+                floating_point_range=seconds(0.001, 10.0),
+            ),
+        )
+        self.declare_parameter(
+            "max_state_age_s",
+            0.1,
+            d(
+                description="joint states older than this when read (a backlog after a stall) are dropped, s",
+                read_only=True,
+                floating_point_range=seconds(0.001, 10.0),
+            ),
+        )
+        self.declare_parameter(
+            "diagnostics_period_s",
+            1.0,
+            d(description="/diagnostics period, s", read_only=True, floating_point_range=seconds(0.01, 60.0)),
+        )
+        port = self.get_parameter("port").value or link.port
+        self._port = port
+        transport = SerialTransport(
+            port,
+            int(self.get_parameter("baud").value),
+            reconnect_interval_s=float(self.get_parameter("reconnect_interval_s").value),
+            stale_timeout_s=float(self.get_parameter("stale_timeout_s").value),
+        )
+        self._core = BridgeCore(
+            transport,
+            config,
+            stamp_clock=lambda: self.get_clock().now().nanoseconds,
+            auto_enable=bool(self.get_parameter("auto_enable").value),
+            command_timeout_s=float(self.get_parameter("command_timeout_s").value),
+            ack_timeout_s=float(self.get_parameter("ack_timeout_s").value),
+            max_state_age_s=float(self.get_parameter("max_state_age_s").value),
+        )
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self._state_pub = self.create_publisher(JointState, "/joint_states", reliable)
+        self._glove_pub = self.create_publisher(GloveState, "/exo/glove/state", 10)
+        self._estop_pub = self.create_publisher(Bool, "/exo/estop", 10)
+        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_subscription(JointCommand, "/exo/joint_commands", self._on_command, reliable)
+        self.create_subscription(GloveCommand, "/exo/glove/command", self._on_glove, 10)
+        self.create_subscription(Bool, "/exo/estop", self._on_estop, 10)
+        self.create_service(Trigger, "/exo/bridge/reset", self._on_reset)
+        self.create_service(Trigger, "/exo/bridge/enable", self._on_enable)
+        self.create_service(Trigger, "/exo/bridge/disable", self._on_disable)
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(
+            float(self.get_parameter("diagnostics_period_s").value), self._publish_diagnostics, clock=steady
+        )
+        self._state_msg = JointState(name=list(ACTUATED_JOINTS))
+
+        opened = self._core.start()
+        self.get_logger().info(
+            f"serial bridge on {port} ({'open' if opened else 'not there yet: retrying'}), "
+            f"stale after {transport.stale_timeout_s * 1e3:.0f} ms, auto_enable {self._core.want_enabled}"
+        )
+        self.failure: Exception | None = None  # set if the reader thread died
+        self._stop = threading.Event()
+        self._reader = threading.Thread(target=self._read_loop, name="serial_reader", daemon=True)
+        self._reader.start()
+
+    # --- the reader thread ----------------------------------------------------------------
+    def _read_loop(self):
+        core = self._core
+        try:
+            while not self._stop.is_set() and rclpy.ok():
+                events = core.poll()
+                self._publish_events(events)
+                if not events.frames:
+                    core.wait_readable(READER_WAIT_S)
+        except Exception as exc:  # a bug here must not leave a node that silently publishes nothing
+            if self._stop.is_set() or not rclpy.ok():
+                return  # shutting down: the context went away under a publish
+            self.failure = exc
+            self.get_logger().fatal(f"serial reader failed: {exc!r}; shutting down\n{traceback.format_exc()}")
+            rclpy.try_shutdown()
+
+    def _publish_events(self, events):
+        msg = self._state_msg
+        for s in events.joint_states:
+            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(s.stamp_ns, 1_000_000_000)
+            msg.position = s.position_rad.tolist()
+            msg.velocity = s.velocity_rad_s.tolist()
+            msg.effort = s.effort_nm.tolist()
+            self._state_pub.publish(msg)
+        for g in events.glove_states:
+            out = GloveState()
+            out.header.stamp = self.get_clock().now().to_msg()
+            out.state = glove_msg_state(g.requested, g.output)
+            out.grip_strength = 1.0 if g.output else 0.0
+            out.holding_object = False  # not sensed on this hardware
+            out.payload_mass = 0.0  # unknown
+            self._glove_pub.publish(out)
+        logger = self.get_logger()
+        for level, text in events.logs:
+            if level == LOG_ERROR:
+                logger.error(text)
+            elif level == LOG_WARN:
+                logger.warning(text)
+            else:
+                logger.info(text)
+        if events.estop is not None:
+            self._estop_pub.publish(Bool(data=True))
+
+    # --- commands -------------------------------------------------------------------------
+    def _on_command(self, msg: JointCommand):
+        try:
+            effort = order_efforts(msg.name, msg.effort)
+        except BridgeError as exc:
+            self._core.reject_command()
+            self.get_logger().error(f"joint command rejected: {exc}", throttle_duration_sec=1.0)
+            return
+        self._core.command_torque(effort, stamp_ns(msg.header.stamp) or None)
+
+    def _on_glove(self, msg: GloveCommand):
+        if msg.command not in (GloveCommand.OPEN, GloveCommand.CLOSE):
+            self.get_logger().error(f"glove command rejected: unknown command {msg.command}")
+            return
+        self._core.command_glove(msg.command == GloveCommand.CLOSE, stamp_ns(msg.header.stamp))
+
+    def _on_estop(self, msg: Bool):
+        if not msg.data:
+            return  # false means nothing: the latch is released only by /exo/bridge/reset
+        if not self._core.host_estop:
+            self.get_logger().error("E-STOP (topic): device e-stop sent; latched until /exo/bridge/reset")
+        self._core.estop("/exo/estop")
+
+    def _answer(self, req, response, what: str):
+        if isinstance(req, str):
+            response.success, response.message = False, f"{what} refused: {req}"
+        elif not req.wait(SERVICE_ACK_TIMEOUT_S) or req.result is None:
+            response.success = False
+            response.message = f"{what}: no ACK from the device within {SERVICE_ACK_TIMEOUT_S} s"
+        else:
+            response.success = req.ok
+            response.message = f"{what}: device answered {AckResult(req.result).name}"
+        return response
+
+    def _on_reset(self, request, response):
+        self.get_logger().info("e-stop reset requested")
+        return self._answer(self._core.reset_estop(), response, "e-stop reset")
+
+    def _on_enable(self, request, response):
+        return self._answer(self._core.enable(), response, "enable")
+
+    def _on_disable(self, request, response):
+        return self._answer(self._core.disable(), response, "disable")
+
+    def _on_set_parameters(self, params):
+        from rcl_interfaces.msg import SetParametersResult
+
+        for prm in params:
+            if prm.name == "auto_enable":
+                if not isinstance(prm.value, bool):
+                    return SetParametersResult(successful=False, reason="auto_enable must be true or false")
+                if prm.value:
+                    self._core.enable()
+                else:
+                    self._core.disable()
+        return SetParametersResult(successful=True)
+
+    # --- diagnostics ----------------------------------------------------------------------
+    def _publish_diagnostics(self):
+        level, message, values = self._core.diagnostics()
+        status = DiagnosticStatus(name="exo_hw_bridge: serial_bridge", hardware_id=self._port)
+        status.level = _LEVELS[level]
+        status.message = message
+        status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self._diag_pub.publish(array)
+
+    def destroy_node(self):
+        self._stop.set()
+        if self._reader.is_alive():
+            self._reader.join(timeout=1.0)
+        self._core.close()
+        return super().destroy_node()
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = None
+    status = 0
+    try:
+        node = SerialBridge()
+        gc.freeze()  # start-up objects out of the collector's way: shorter GC pauses in the loop
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (CalibrationError, TransportError, BridgeError) as exc:
+        print(f"serial_bridge: {exc}", file=sys.stderr)
+        status = 1
+    finally:
+        if node is not None:
+            if node.failure is not None:
+                status = 1
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main())
