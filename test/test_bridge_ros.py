@@ -45,15 +45,13 @@ COMMAND = (0.5, 1.0, 0.3)  # N m
 
 
 def applied_torque(tau_nm) -> np.ndarray:
-    """What the device applies for tau_nm: whole driver counts of (robot.yaml gain /
-    bridge.yaml driver_counts_per_unit) N m each, computed here by hand."""
+    """What the device applies for tau_nm: whole driver counts of bridge.yaml's
+    torque_nm_per_count N m each, computed here by hand."""
     import yaml
 
     from exo_hw_bridge.calibration import config_path
-    from exo_planning.robot_model import load_robot_model
 
-    per_unit = yaml.safe_load(config_path().read_text())["calibration"]["driver_counts_per_unit"]
-    nm_per_count = np.asarray(load_robot_model().command_gain_nm_per_unit, dtype=float) / per_unit
+    nm_per_count = float(yaml.safe_load(config_path().read_text())["calibration"]["torque_nm_per_count"])
     return np.round(np.asarray(tau_nm) / nm_per_count) * nm_per_count
 
 

@@ -35,12 +35,12 @@ device:
   heartbeat_period_s: 0.02
 
 calibration:
-  # Driver scale: one driver unit (the paper's controller output u, paper-notes
-  # "Units convention") is this many counts in TORQUE_CMD (int16). With robot.yaml's
-  # command_gain_nm_per_unit = 10 N m per unit, 1 count = 0.01 N m and the int16 range is
-  # +-327 N m, far beyond the 40/40/20 N m limits. The firmware maps counts to PWM duty
-  # with EXO_DRIVER_FULL_SCALE_COUNTS (exo_due.ino).
-  driver_counts_per_unit: 1000
+  # Torque quantum of TORQUE_CMD (int16), N m per count: 0.01 N m, so the int16 range is
+  # +-327 N m, far beyond the 40/40/20 N m limits (4000/4000/2000 counts, the firmware's
+  # defaults). Fixed in N m on purpose: robot.yaml's command_gain_nm_per_unit (the unit of
+  # the paper's controller output, a calibration) can change without touching the wire or
+  # the firmware. The firmware maps counts to PWM duty with EXO_DRIVER_FULL_SCALE_COUNTS.
+  torque_nm_per_count: 0.01
   # Per actuated joint (robot.yaml actuated_joints order):
   #   counts_per_rev: encoder counts per joint revolution: a 512-line quadrature encoder
   #     (x4 decoding = 2048 counts per motor revolution) behind a 100:1 gearbox

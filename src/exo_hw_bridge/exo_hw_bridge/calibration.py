@@ -7,11 +7,14 @@ robot model's actuator gain (src/exo_planning/config/robot.yaml):
 
     q [rad]        = offset_rad + encoder_direction * 2 pi * counts / counts_per_rev
     dq [rad/s]     = encoder_direction * 2 pi * counts_per_s / counts_per_rev
+    driver counts  = motor_direction * round(tau [N m] / torque_nm_per_count)
     u [driver unit] = tau [N m] / command_gain_nm_per_unit     (paper-notes "Units convention")
-    driver counts  = motor_direction * round(u * driver_counts_per_unit)
 
-so that with the defaults (gain 10 N m per unit, 1000 counts per unit) one driver count is
-0.01 N m. The paper gives none of these numbers; bridge.yaml says why each was chosen.
+One driver count on the wire is a fixed joint torque (torque_nm_per_count, 0.01 N m by
+default), deliberately independent of robot.yaml's command gain: that gain is the
+calibration of the paper's controller unit (docs/calibration.md) and may change without
+touching the firmware, whose torque limits stay 4000/4000/2000 counts = 40/40/20 N m. The
+paper gives none of these numbers; bridge.yaml says why each was chosen.
 
 Also loads the link and device settings of bridge.yaml (load_bridge_config).
 """
@@ -86,7 +89,7 @@ class Calibration:
 
     joints: tuple  # 3 x JointCalibration
     command_gain_nm_per_unit: np.ndarray  # (3,) N m per driver unit (robot.yaml actuator)
-    driver_counts_per_unit: float  # TORQUE_CMD counts per driver unit
+    torque_nm_per_count: float  # joint torque of one TORQUE_CMD count, N m
 
     def __post_init__(self) -> None:
         if len(self.joints) != 3 or tuple(j.name for j in self.joints) != ACTUATED_JOINTS:
@@ -95,8 +98,8 @@ class Calibration:
         if np.any(gain <= 0):
             raise CalibrationError(f"command_gain_nm_per_unit must be > 0, got {gain.tolist()}")
         object.__setattr__(self, "command_gain_nm_per_unit", gain)
-        if not (math.isfinite(self.driver_counts_per_unit) and self.driver_counts_per_unit > 0):
-            raise CalibrationError(f"driver_counts_per_unit must be > 0, got {self.driver_counts_per_unit!r}")
+        if not (math.isfinite(self.torque_nm_per_count) and self.torque_nm_per_count > 0):
+            raise CalibrationError(f"torque_nm_per_count must be > 0, got {self.torque_nm_per_count!r}")
 
     # -- per-joint constants ------------------------------------------------------------
     @property
@@ -113,7 +116,7 @@ class Calibration:
     def nm_per_count(self) -> np.ndarray:
         """(3,) joint torque per driver count, N m, signed by motor_direction."""
         sign = np.array([j.motor_direction for j in self.joints], dtype=float)
-        return sign * self.command_gain_nm_per_unit / self.driver_counts_per_unit
+        return sign * self.torque_nm_per_count
 
     # -- encoder ------------------------------------------------------------------------
     def counts_to_rad(self, counts) -> np.ndarray:
@@ -241,8 +244,8 @@ def parse_calibration(block: Mapping, command_gain_nm_per_unit) -> Calibration:
     extra = set(joints_block) - set(ACTUATED_JOINTS)
     if extra:
         raise CalibrationError(f"{where}.joints: unknown joints {sorted(extra)} (actuated: {ACTUATED_JOINTS})")
-    cpu = _number(_get(block, "driver_counts_per_unit", where), f"{where}.driver_counts_per_unit", 1e-6, 1e6)
-    return Calibration(tuple(joints), np.asarray(command_gain_nm_per_unit, dtype=float), cpu)
+    per_count = _number(_get(block, "torque_nm_per_count", where), f"{where}.torque_nm_per_count", 1e-6, 10.0)
+    return Calibration(tuple(joints), np.asarray(command_gain_nm_per_unit, dtype=float), per_count)
 
 
 def parse_bridge_config(data: Mapping, robot_model=None) -> BridgeConfig:

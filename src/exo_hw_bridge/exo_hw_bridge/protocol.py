@@ -260,8 +260,8 @@ class Heartbeat(_Message):
 class TorqueCommand(_Message):
     """Motor-driver command per actuated joint, driver counts (int16), ACTUATED_JOINTS order.
 
-    1 driver unit (the paper's controller output u) = ``driver_counts_per_unit`` counts;
-    joint torque = command_gain_nm_per_unit * u (calibration.py). Feeds the watchdog; no ack.
+    One count = ``torque_nm_per_count`` (0.01 N m) of joint torque, independent of the
+    controller's unit (calibration.py). Feeds the watchdog; no ack.
     """
 
     TYPE: ClassVar[MsgType] = MsgType.TORQUE_CMD

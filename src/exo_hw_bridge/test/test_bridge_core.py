@@ -19,12 +19,13 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+import yaml
 
 from exo_hw_bridge import bridge_core as bc
 from exo_hw_bridge import device as d
 from exo_hw_bridge import emulated_device as ed
 from exo_hw_bridge import protocol as p
-from exo_hw_bridge.calibration import load_bridge_config
+from exo_hw_bridge.calibration import config_path, load_bridge_config
 from exo_hw_bridge.transport import SerialTransport
 
 CONFIG = load_bridge_config()
@@ -34,11 +35,12 @@ PERIOD_NS = CONFIG.device.control_period_us * 1000
 T0 = 1000.0  # s, the host's monotonic clock at the start
 WALL0_NS = 1_700_000_000_000_000_000  # the host's stamp clock at the start, ns
 #: N m per driver count, computed here from robot.yaml and bridge.yaml (not through calibration.py)
-NM_PER_COUNT = CONFIG.calibration.command_gain_nm_per_unit / 1000.0
+#: bridge.yaml's torque quantum, read from the file by hand (N m per driver count).
+NM_PER_COUNT = np.full(3, float(yaml.safe_load(config_path().read_text())["calibration"]["torque_nm_per_count"]))
 
 
 def counts(tau_nm):
-    """Driver counts of a torque, by hand: round(tau / (gain / counts_per_unit))."""
+    """Driver counts of a torque, by hand: round(tau / torque_nm_per_count)."""
     return [int(round(t / g)) for t, g in zip(tau_nm, NM_PER_COUNT, strict=True)]
 
 
@@ -305,7 +307,7 @@ def test_joint_states_in_si_units_with_device_clock_stamps(rig):
         assert np.all(np.abs(s.position_rad - q) <= half_count + 1e-12)
         assert np.array_equal(s.velocity_rad_s, np.zeros(3))
         assert s.mode == p.Mode.ENABLED
-    # torque -> counts (robot.yaml gain / 1000 N m per count) at the device -> applied effort
+    # torque -> counts (bridge.yaml's 0.01 N m per count) at the device -> applied effort
     expected = counts([2.345, -7.891, 0.5])
     assert rig.device.core.applied == expected
     assert np.allclose(rig.states[-1].effort_nm, np.array(expected) * NM_PER_COUNT, atol=1e-12)

@@ -60,10 +60,11 @@ def test_torque_scale_matches_the_firmware_defaults(cal):
         == c.load_bridge_config().device.watchdog_timeout_ms
     )
     assert c.load_bridge_config().device.torque_limit_counts == (4000, 4000, 2000)
-    # 1 count = gain / counts_per_unit = 10 / 1000 N m
+    # 1 count = bridge.yaml's torque_nm_per_count = 0.01 N m, whatever the controller's unit
     assert cal.nm_per_count == pytest.approx([0.01, 0.01, 0.01])
-    assert cal.torque_to_units([11.0, -4.4, 0.0]) == pytest.approx([1.1, -0.44, 0.0])
-    assert cal.units_to_torque([1.1, -0.44, 0.0]) == pytest.approx([11.0, -4.4, 0.0])
+    gain = np.asarray(cal.command_gain_nm_per_unit)
+    assert cal.torque_to_units([11.0, -4.4, 0.0]) == pytest.approx(np.array([11.0, -4.4, 0.0]) / gain)
+    assert cal.units_to_torque([1.1, -0.44, 0.0]) == pytest.approx(np.array([1.1, -0.44, 0.0]) * gain)
 
 
 def test_torque_rounding_saturation_and_nan(cal):
@@ -97,7 +98,7 @@ def test_directions_flip_signs(raw_config):
         (("calibration", "joints", "shoulder_flexion", "encoder_direction"), 2, "must be 1 or -1"),
         (("calibration", "joints", "shoulder_flexion", "counts_per_rev"), 0, "counts_per_rev"),
         (("calibration", "joints", "elbow_flexion", "offset_rad"), float("nan"), "expected a number"),
-        (("calibration", "driver_counts_per_unit"), -1, "driver_counts_per_unit"),
+        (("calibration", "torque_nm_per_count"), -1, "torque_nm_per_count"),
         (("link", "port"), "", "link.port"),
         (("device", "watchdog_timeout_ms"), 2, "watchdog_timeout_ms"),
         (("device", "glove_off_on_estop"), "yes", "glove_off_on_estop"),
