@@ -7,6 +7,7 @@
     exo analyze BAG [BAG ...] [--out DIR]
     exo experiment benchmark-2dof --out DIR
     exo experiment table3 --trials 12 --out DIR
+    exo experiment tune --out DIR
 
 `exo run` starts every node as its own process (the same processes a ROS 2 launch file
 starts), waits until they have discovered each other, sends the ExecuteTask goal, shows
@@ -291,13 +292,15 @@ def build_parser() -> argparse.ArgumentParser:
     analyze.set_defaults(func=lambda a: _delegate("exo_bringup.analysis", a.rest))
 
     experiment = sub.add_parser("experiment", help="offline experiments of the paper (section IV, Table III)")
-    experiment.add_argument("name", choices=["benchmark-2dof", "table3"])
+    experiment.add_argument("name", choices=["benchmark-2dof", "table3", "tune"])
     experiment.add_argument("rest", nargs=argparse.REMAINDER)
     experiment.set_defaults(
         func=lambda a: _delegate(
-            {"benchmark-2dof": "exo_bringup.experiments.benchmark_2dof", "table3": "exo_bringup.experiments.table3"}[
-                a.name
-            ],
+            {
+                "benchmark-2dof": "exo_bringup.experiments.benchmark_2dof",
+                "table3": "exo_bringup.experiments.table3",
+                "tune": "exo_bringup.experiments.tuning_run",
+            }[a.name],
             a.rest,
         )
     )

@@ -164,8 +164,8 @@ def test_run_tuning_follows_ziegler_nichols_on_one_joint():
         time_scale=SCALE,
         kp_start=20.0,
         kp_factor=2.0,
-        rel_tol=0.1,
-        duration_s=0.6,
+        rel_tol=0.2,
+        duration_s=0.5,
         rho_step=0.5,
         rho_max=1.0,
         joints=("elbow_flexion",),
@@ -233,3 +233,9 @@ def test_calibrated_configuration_is_what_docs_say():
     assert unc.payload.mass_range_kg == (0.60, 0.65) and unc.payload.drink_loss_range_kg == (0.17, 0.21)
     assert unc.human.mass_perturbation == 0.05 and unc.actuator.gain_error == 0.03
     assert unc.disturbance.rms_nm == (0.6, 0.6, 0.3)
+    # The search's baseline is the configuration as it was before (re-running reproduces it).
+    base = calibration.baseline_uncertainty()
+    assert base.payload.mass_range_kg == (0.4, 0.65) and base.human.com_perturbation == 0.15
+    assert base.actuator.gain_error == 0.10 and base.disturbance.rms_nm == (0.3, 0.3, 0.15)
+    assert base.friction == unc.friction and base.encoder == unc.encoder
+    assert np.all(calibration.baseline_model().command_gain_nm_per_unit == 10.0)

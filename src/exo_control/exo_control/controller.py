@@ -35,6 +35,14 @@ same way, and a reference set before the first state is kept as it is.
 
 Vectorised over a batch of trials: batch_shape=(B,) makes q, dq and every output (B, 3);
 the numbers of each trial are identical to running it alone (tested).
+
+Per-trial configuration (offline experiments): with batch_shape=(B,), gravity may be a
+sequence of B modes and trial_gains={name: (B, 3) array} replaces some gains per trial, so
+one batched controller runs several methods at once (Table III: PD is FSMC with rho = 0,
+paper section III, and the gravity modes differ only in the segments compensated). Each
+trial's numbers equal those of a controller built with that trial's gains and mode alone,
+bit for bit (tested); the controller kind is shared. set_gains / set_gain_set apply one
+GainSet to every trial and so end the per-trial gains.
 """
 
 from __future__ import annotations
@@ -45,7 +53,7 @@ import numpy as np
 
 from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
 
-from .gains import GAIN_NAMES, GainError, GainSet, load_gains
+from .gains import GAIN_NAMES, GainError, GainSet, load_gains, trial_gain_arrays
 from .gravity import GRAVITY_MODES, GravityCompensator
 from .laws import CONTROLLER_KINDS, SlidingModeLaw
 from .safety import SafetyStatus, SafetySupervisor
@@ -80,7 +88,8 @@ class ControlOutput:
     error_rate (rad/s), error_integral (rad s), sliding_surface S (rad/s, eq. 10), membership
     mu1 (eq. 19). equivalent_control and switching_control in N m (command gain * u_eq,
     command gain * u_s); gravity_torque tau_g (N m, eq. 23). During a crossfade or in a
-    safe state effort_nm differs from equivalent + switching + gravity.
+    safe state effort_nm differs from equivalent + switching + gravity. gravity_mode is
+    "per_trial" when the trials of a batch use different modes.
     """
 
     time_s: float
@@ -117,11 +126,25 @@ def check_controller_kind(kind) -> str:
     return kind
 
 
-def check_gravity(mode) -> str:
-    """Return mode if it is a gravity compensation mode; ModeError otherwise."""
-    if mode not in GRAVITY_MODES:
-        raise ModeError(f"unknown gravity compensation mode {mode!r}; choose from {', '.join(GRAVITY_MODES)}")
-    return mode
+def check_gravity(mode, batch_shape: tuple | None = None):
+    """Return mode if it is a gravity compensation mode; ModeError otherwise.
+
+    With batch_shape (B,), a sequence of B modes (one per trial) is accepted and returned
+    as a tuple.
+    """
+    if isinstance(mode, str):
+        if mode not in GRAVITY_MODES:
+            raise ModeError(f"unknown gravity compensation mode {mode!r}; choose from {', '.join(GRAVITY_MODES)}")
+        return mode
+    try:
+        modes = tuple(mode)
+    except TypeError:
+        raise ModeError(f"gravity: expected a mode name or a sequence of them, got {mode!r}") from None
+    if batch_shape is None or len(batch_shape) != 1 or len(modes) != batch_shape[0]:
+        raise ModeError(f"per-trial gravity modes need batch_shape=({len(modes)},), got {batch_shape}")
+    for m in modes:
+        check_gravity(m)
+    return modes
 
 
 class JointController:
@@ -133,6 +156,9 @@ class JointController:
     derivative: "difference" (algorithm box) or "velocity" (de = dq_d - dq).
     batch_shape: () or (B,). watchdog_timeout_s, safe_state ("hold"/"zero"): see
     exo_control.safety. transfer_time_s: crossfade length of a bumpless transfer (s).
+    Per trial (batch_shape=(B,) only): gravity may be a sequence of B modes; trial_gains
+    {name: (B, 3) array} overrides some of k1, k2, rho, lam per trial (validated against
+    gains.bounds).
     """
 
     def __init__(
@@ -146,13 +172,16 @@ class JointController:
         watchdog_timeout_s: float = 0.1,
         safe_state: str = "hold",
         transfer_time_s: float = 0.2,
+        trial_gains=None,
     ):
         self._model = model if model is not None else load_robot_model()
         self._gains = gains if gains is not None else load_gains()
         if tuple(self._gains.joint_names) != ACTUATED_JOINTS:
             raise GainError(f"gains must be for {list(ACTUATED_JOINTS)}, got {list(self._gains.joint_names)}")
         self._kind = check_controller_kind(controller)
-        self._gravity = check_gravity(gravity)
+        batch = tuple(int(b) for b in batch_shape)
+        self._gravity = check_gravity(gravity, batch)
+        law_gains = trial_gain_arrays(self._gains, batch, trial_gains)
         try:
             transfer = float(transfer_time_s)
         except (TypeError, ValueError):
@@ -161,8 +190,9 @@ class JointController:
             raise ControllerInputError(f"transfer_time_s: must be >= 0 and finite, got {transfer_time_s!r}")
         self._transfer = transfer
         g = self._gains
-        self._law = SlidingModeLaw(controller, g.k1, g.k2, g.rho, g.lam, g.sampling_time_s, derivative)
-        self._batch_shape = tuple(int(b) for b in batch_shape)
+        self._law = SlidingModeLaw(controller, *(law_gains[name] for name in GAIN_NAMES), g.sampling_time_s, derivative)
+        self._trial_gains = {name: law_gains[name] for name in (trial_gains or {})}
+        self._batch_shape = batch
         self._shape = self._batch_shape + (3,)
         self._gravity_model = GravityCompensator(self._model)
         self._command_gain = np.asarray(self._model.command_gain_nm_per_unit, dtype=float).copy()
@@ -199,8 +229,14 @@ class JointController:
         return self._kind
 
     @property
-    def gravity_mode(self) -> str:
+    def gravity_mode(self):
+        """The gravity mode (str), or a tuple of one mode per trial."""
         return self._gravity
+
+    @property
+    def trial_gains(self) -> dict:
+        """The per-trial gain overrides in force, {name: (B, 3) array} (empty when none)."""
+        return dict(self._trial_gains)
 
     @property
     def sampling_time_s(self) -> float:
@@ -245,10 +281,11 @@ class JointController:
         """Switch the control law and/or gravity compensation without a torque jump.
 
         controller: "pd", "smc", "fsmc" ("asmc" raises ModeError: ASMC_REASON). gravity:
-        "none", "partial", "full". Both are validated before either changes.
+        "none", "partial", "full" (or, batched, a sequence of one per trial). Both are
+        validated before either changes.
         """
         kind = self._kind if controller is None else check_controller_kind(controller)
-        mode = self._gravity if gravity is None else check_gravity(gravity)
+        mode = self._gravity if gravity is None else check_gravity(gravity, self._batch_shape)
         if kind == self._kind and mode == self._gravity:
             return
         if self._kind == "pd" and kind != "pd":
@@ -282,6 +319,7 @@ class JointController:
             )
         self._law.set_gains(k1=gains.k1, k2=gains.k2, rho=gains.rho, lam=gains.lam)
         self._gains = gains
+        self._trial_gains = {}
         self._start_ramp()
 
     def estop(self, reason: str = "e-stop") -> None:
@@ -398,7 +436,7 @@ class JointController:
                 switching_control=gain * law.switching_control,
                 gravity_torque=tau_g,
                 controller=self._kind,
-                gravity_mode=self._gravity,
+                gravity_mode=self._gravity if isinstance(self._gravity, str) else "per_trial",
                 safety_state=state,
                 safety_reason=reason,
             )

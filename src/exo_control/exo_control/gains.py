@@ -150,6 +150,39 @@ class GainSet:
         }
 
 
+def trial_gain_arrays(gains: GainSet, batch_shape: tuple, overrides: Mapping | None) -> dict:
+    """The law's gain arrays with some replaced per trial (batched offline experiments).
+
+    gains: the GainSet every trial starts from; batch_shape: (B,); overrides: {name: array
+    batch_shape + (n,)} for some of GAIN_NAMES (e.g. {"rho": rows of 0 for PD trials}). Each
+    value is checked against gains.bounds like a single gain. Returns {name: array}, (n,)
+    for the names not overridden and batch_shape + (n,) for the others, all read-only.
+    Raises GainError (nothing changes) for unknown names, wrong shapes or bad values.
+    """
+    overrides = dict(overrides or {})
+    unknown = set(overrides) - set(GAIN_NAMES)
+    if unknown:
+        raise GainError(f"per-trial gains: unknown names {sorted(unknown)}; use {', '.join(GAIN_NAMES)}")
+    shape = tuple(int(b) for b in batch_shape) + (len(gains.joint_names),)
+    if len(shape) < 2 and overrides:
+        raise GainError("per-trial gains need a batched controller (batch_shape=(B,))")
+    out = {}
+    for name in GAIN_NAMES:
+        if name not in overrides:
+            out[name] = getattr(gains, name)
+            continue
+        try:
+            arr = np.array(overrides[name], dtype=float)
+        except (TypeError, ValueError):
+            raise GainError(f"per-trial {name}: expected numbers, got {overrides[name]!r}") from None
+        if arr.shape != shape:
+            raise GainError(f"per-trial {name}: expected shape {shape}, got {arr.shape}")
+        for index in np.ndindex(arr.shape):
+            gains.bounds.check(name, arr[index], f"trial {index[:-1]} {gains.joint_names[index[-1]]}")
+        out[name] = _readonly(arr)
+    return out
+
+
 def table_ii_gains(sampling_time_s: float = DEFAULT_SAMPLING_TIME_S) -> GainSet:
     """Table II's gains for the three actuated joints (FSMC rows)."""
     return GainSet(

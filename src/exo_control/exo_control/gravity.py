@@ -23,6 +23,11 @@ Modes: "none" (zero), "partial" (exoskeleton segments only), "full" (exoskeleton
 arm). The payload (bottle) is never included: the paper compensates neither it nor its
 changing mass (section V.A).
 
+Per-trial modes: for a batch q (B, 3), mode may also be a sequence of B mode names, one per
+trial (the offline experiments run Table III's four methods in one batch). Each trial is
+computed with its own mode's segment moments through the same elementwise arithmetic, so
+its torque equals torque(q[i], mode[i]) bit for bit ("none" trials are exactly 0).
+
 Units: q in rad (..., 3) over ACTUATED_JOINTS, torques in N m (..., 3).
 """
 
@@ -76,6 +81,7 @@ class GravityCompensator:
     def __init__(self, model):
         self._model = model
         self._moments = {mode: _mass_moments(model, mode) for mode in _SEGMENT_SETS}
+        self._trial_cache: tuple | None = None  # (modes, moments (B, 1) arrays, "none" mask)
         self._k = _gravity_cross_matrix(np.asarray(model.gravity_m_s2, dtype=float))
         self._k_z0 = self._k[:, 2].copy()
         self._k_t = self._k.T.copy()
@@ -84,15 +90,45 @@ class GravityCompensator:
     def model(self):
         return self._model
 
+    def _per_trial(self, modes, shape):
+        """Per-trial (m_u, mom_u, m_f, mom_f) as (B, 1) arrays and the (B,) mask of "none"."""
+        modes = tuple(modes)
+        if len(shape) != 2 or len(modes) != shape[0]:
+            raise ValueError(
+                f"gravity_torque: {len(modes)} per-trial modes need q of shape ({len(modes)}, 3), got {shape}"
+            )
+        cached = self._trial_cache
+        if cached is not None and cached[0] == modes:
+            return cached[1], cached[2]
+        for mode in modes:
+            check_gravity_mode(mode)
+        zero = (0.0, 0.0, 0.0, 0.0)
+        table = np.array([zero if m == "none" else self._moments[m] for m in modes], dtype=float)
+        moments = tuple(table[:, i : i + 1].copy() for i in range(4))
+        none = np.array([m == "none" for m in modes])
+        self._trial_cache = (modes, moments, none)
+        return moments, none
+
     def torque(self, q, mode="full") -> np.ndarray:
-        """Holding torque tau_g (N m), (..., 3), for actuated angles q (..., 3) rad."""
-        check_gravity_mode(mode)
+        """Holding torque tau_g (N m), (..., 3), for actuated angles q (..., 3) rad.
+
+        mode: one of GRAVITY_MODES, or for q (B, 3) a sequence of B of them (one per trial).
+        """
+        per_trial = not isinstance(mode, str)
+        if not per_trial:
+            check_gravity_mode(mode)
         q = np.asarray(q, dtype=float)
         if q.ndim == 0 or q.shape[-1] != 3:
             raise ValueError(f"gravity_torque: q must have shape (..., 3) (actuated joints), got {q.shape}")
-        if mode == "none":
+        none = None
+        if per_trial:
+            (m_u, mom_u, m_f, mom_f), none = self._per_trial(mode, q.shape)
+            if none.all():
+                return np.zeros(q.shape)
+        elif mode == "none":
             return np.zeros(q.shape)
-        m_u, mom_u, m_f, mom_f = self._moments[mode]
+        else:
+            m_u, mom_u, m_f, mom_f = self._moments[mode]
         model = self._model
         frames = link_transforms(model.full_joint_angles(q), model.link_lengths)  # (..., 4, 4, 4)
         shoulder = frames[..., 1, :3, 3]  # origin of frame 2 (= frames 0, 1 for Table I)
@@ -111,14 +147,16 @@ class GravityCompensator:
         out[..., 0] = -(about_origin @ self._k_z0)  # z_0 = (0, 0, 1)
         out[..., 1] = -(about_shoulder * (z2 @ self._k_t)).sum(axis=-1)
         out[..., 2] = -(forearm_about_elbow * (z3 @ self._k_t)).sum(axis=-1)
+        if none is not None and none.any():
+            out[none] = 0.0
         return out
 
 
 def gravity_torque(q, model, mode="full") -> np.ndarray:
     """Eq. (23): holding torque tau_g (N m) for actuated angles q (..., 3) rad.
 
-    model: exo_planning.robot_model.RobotModel. mode: "none", "partial" or "full".
-    Returns (..., 3) N m over (shoulder_abduction, shoulder_flexion, elbow_flexion);
+    model: exo_planning.robot_model.RobotModel. mode: "none", "partial" or "full" (or, for
+    q (B, 3), a sequence of B of them, one per trial). Returns (..., 3) N m over (shoulder_abduction, shoulder_flexion, elbow_flexion);
     tau = +tau_g holds the arm against gravity (eq. 24). Vectorised over leading axes.
     """
     return GravityCompensator(model).torque(q, mode)

@@ -122,17 +122,16 @@ class LawOutput:
 
 
 def _gain_vector(value, name: str, n: int | None) -> np.ndarray:
+    """A gain as an (n,) array over joints, or (..., n) per trial (leading batch axes)."""
     try:
         arr = np.array(value, dtype=float)
     except (TypeError, ValueError):
         raise LawError(f"{name}: expected numbers, got {value!r}") from None
-    if arr.ndim > 1:
-        raise LawError(f"{name}: expected a scalar or a 1-D array over joints, got shape {arr.shape}")
     if n is not None:
         if arr.ndim == 0:
             arr = np.full(n, float(arr))
-        elif arr.shape != (n,):
-            raise LawError(f"{name}: expected {n} values (one per joint), got {arr.shape[0]}")
+        elif arr.shape[-1] != n:
+            raise LawError(f"{name}: expected {n} values (one per joint) on the last axis, got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise LawError(f"{name}: every value must be finite, got {arr.tolist()}")
     return np.atleast_1d(arr)
@@ -149,6 +148,12 @@ class SlidingModeLaw:
 
     State: the previous error and the error integral, shaped like the first step's error
     (..., n) (a leading batch of trials is allowed).
+
+    Per-trial gains: k1, k2, rho and lam may also be (B, n) arrays (k1's last axis sets n),
+    one row per trial of a (B, n) state, so one batched law runs trials with different
+    gains (e.g. PD as rho = 0 beside FSMC). Every operation is elementwise, so a
+    trial's numbers are those of a law built with that trial's (n,) row alone (tested).
+    The arrays must broadcast against the state; set_gains accepts the same shapes.
     """
 
     def __init__(self, kind, k1, k2, rho, lam, sampling_time_s, derivative="difference"):
@@ -162,7 +167,7 @@ class SlidingModeLaw:
             raise LawError(f"sampling_time_s: expected a number, got {sampling_time_s!r}") from None
         if not np.isfinite(ts) or ts <= 0.0:
             raise LawError(f"sampling_time_s: must be positive and finite, got {sampling_time_s!r}")
-        n = _gain_vector(k1, "k1", None).shape[0]
+        n = _gain_vector(k1, "k1", None).shape[-1]
         gains = self._validated(n, k1, k2, rho, lam)
         self._kind = kind
         self._derivative = derivative

@@ -102,7 +102,9 @@ def test_holds_the_measured_pose_without_a_reference_and_follows_a_spline():
 
 
 def test_fsmc_removes_the_payload_error_pd_leaves():
-    payload = np.array([0.8, 1.5, 0.6])  # N m the compensation does not know about
+    # N m the compensation does not know about: half of what the switching term can hold
+    # (|u_s| <= rho in driver units, rho * command gain in N m), so FSMC can remove it.
+    payload = 0.5 * table_ii_gains().rho * KC
     final = {}
     for kind in ("pd", "fsmc"):
         ctrl = make(controller=kind, gravity="full")

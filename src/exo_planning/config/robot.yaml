@@ -87,8 +87,11 @@ limits:
 # The project reads u as a motor-driver command in "driver units" and converts it to
 # joint torque with command_gain_nm_per_unit. The gain is the single calibration of the
 # simulator against Table III's PD + full gravity compensation row (docs/calibration.md).
+# Calibrated (docs/calibration.md, stage per_joint): 10 N m/unit x (0.195, 0.166, 0.226).
+# Was 10.0 on every joint (an assumed driver scale), which left PD + full compensation
+# with 0.0045-0.007 rad RMSE against the paper's 0.033-0.045 rad.
 actuator:
   command_gain_nm_per_unit:
-    shoulder_abduction: 10.0
-    shoulder_flexion: 10.0
-    elbow_flexion: 10.0
+    shoulder_abduction: 1.95
+    shoulder_flexion: 1.66
+    elbow_flexion: 2.26

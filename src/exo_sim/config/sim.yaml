@@ -3,9 +3,11 @@
 # states its unit and why it was chosen; the package README lists the same table.
 # The paper (Teng, Gull, Bai 2020) gives none of these except the bottle's mass range.
 #
-# CALIBRATION KNOBS (to be fitted against Table III's PD + full gravity compensation row;
+# CALIBRATION KNOBS (fitted against Table III's PD + full gravity compensation row;
 # UncertaintyConfig.calibrated(...)): disturbance.rms_nm (disturbance_scale),
 # actuator.gain_error, payload.mass_range_kg, human.mass_perturbation / com_perturbation.
+# Calibrated values below are marked "calibrated"; procedure and numbers in
+# docs/calibration.md (exo_bringup.experiments.calibration).
 
 simulator:
   control_period_s: 0.002        # T_s, s: the controller's sampling period (not in the paper; 500 Hz)
@@ -15,8 +17,11 @@ simulator:
 uncertainty:
   payload:                       # the bottle (section V.B, Fig. 6)
     enabled: true
-    mass_range_kg: [0.4, 0.65]   # full bottle, uniform per trial (section V.B)
-    drink_loss_range_kg: [0.10, 0.25]  # water drunk in one drinking hold, uniform per trial
+    # Calibrated (docs/calibration.md): "during each trial, the weight of the bottle varies
+    # from 0.4-0.65 kg due to water consumption" read as one nearly full bottle drunk down to
+    # ~0.4 kg in every trial (was: full mass 0.4-0.65 per trial, 0.10-0.25 kg drunk).
+    mass_range_kg: [0.60, 0.65]  # full bottle, uniform per trial
+    drink_loss_range_kg: [0.17, 0.21]  # drawn; ~1.2 x this is drunk (drinking lasts ~18 s)
     drink_duration_s: 15.0       # Fig. 6 hold at the mouth (28-43 s): rate = loss / duration
     empty_mass_kg: 0.10          # floor: a reusable plastic bottle
     glove_closing_time_s: 2.0    # closed this long before the bottle is held (Fig. 6 allots 5 s)
@@ -26,8 +31,10 @@ uncertainty:
     drink_max_speed_rad_s: 0.05  # ... while held there: every joint slower than this
   human:                         # the user's arm differs from Table IV's approximate values
     enabled: true
-    mass_perturbation: 0.15      # +-15 % uniform per trial on human upper-arm / forearm mass
-    com_perturbation: 0.15       # +-15 % uniform per trial on their COM distances
+    # Calibrated (docs/calibration.md; was 0.15): one user in all trials of Table III, so the
+    # per-trial part of the arm's model error is small (strap placement, posture).
+    mass_perturbation: 0.05      # +-5 % uniform per trial on human upper-arm / forearm mass
+    com_perturbation: 0.05       # +-5 % uniform per trial on their COM distances
   friction:                      # tau_f = -(Fc tanh(v / v_eps) + b v) per joint
     enabled: true
     coulomb_nm: [0.4, 0.4, 0.2]        # Fc, N m: geared DC motor joints of this size
@@ -38,7 +45,7 @@ uncertainty:
     form: coulomb_viscous        # or paper_literal: (Fc + b) v + s(v) (eq. 21 as printed)
   actuator:
     enabled: true
-    gain_error: 0.10             # gain_true / gain_nominal uniform in [0.9, 1.1] per trial and joint
+    gain_error: 0.03             # calibrated (was 0.10): one robot; per-trial part (temperature) +-3 %
     saturate: true               # clamp to robot.yaml torque limits
     delay_samples: 1             # command of step k applied during step k+1 (compute, then write)
     reflected_inertia_kg_m2: [0.02, 0.02, 0.02]  # rotor ~3e-6 kg m^2 x gear ~80^2
@@ -48,6 +55,6 @@ uncertainty:
     velocity_cutoff_hz: 25.0     # low-pass on the backward difference
   disturbance:                   # smooth band-limited random torque (sum of sines)
     enabled: true
-    rms_nm: [0.3, 0.3, 0.15]     # RMS per joint, N m (calibration knob)
+    rms_nm: [0.6, 0.6, 0.3]      # RMS per joint, N m; calibrated x2 (was 0.3, 0.3, 0.15)
     band_hz: [0.1, 2.0]          # involuntary human motion, cable drag, wheelchair motion
     n_components: 8              # sines per joint

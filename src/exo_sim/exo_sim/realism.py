@@ -61,8 +61,8 @@ class PayloadConfig:
     """The bottle. Defaults: section V.B and Fig. 6 of the paper; see the README."""
 
     enabled: bool = True
-    mass_range_kg: tuple = (0.4, 0.65)  # full bottle, drawn per trial (section V.B)
-    drink_loss_range_kg: tuple = (0.10, 0.25)  # drunk over one drinking hold, drawn per trial
+    mass_range_kg: tuple = (0.60, 0.65)  # full bottle, drawn per trial (calibrated, docs/calibration.md)
+    drink_loss_range_kg: tuple = (0.17, 0.21)  # drunk over one drinking hold, drawn per trial (calibrated)
     drink_duration_s: float = 15.0  # the drinking hold of Fig. 6 (28-43 s): sets the rate
     empty_mass_kg: float = 0.10  # floor: the bottle itself
     glove_closing_time_s: float = 2.0  # glove closed this long before the bottle is held
@@ -77,8 +77,8 @@ class HumanConfig:
     """Per-trial uniform multiplicative perturbation of the human segments, +-fraction."""
 
     enabled: bool = True
-    mass_perturbation: float = 0.15  # human upper-arm and forearm masses, independently
-    com_perturbation: float = 0.15  # their COM distances from the proximal joint
+    mass_perturbation: float = 0.05  # human upper-arm and forearm masses, independently (calibrated)
+    com_perturbation: float = 0.05  # their COM distances from the proximal joint (calibrated)
 
 
 @dataclass(frozen=True)
@@ -99,7 +99,7 @@ class ActuatorConfig:
     """Motor, gear and driver between the commanded and the true joint torque."""
 
     enabled: bool = True
-    gain_error: float = 0.10  # per-trial, per-joint uniform +-fraction of gain_true/gain_nominal
+    gain_error: float = 0.03  # per-trial, per-joint uniform +-fraction of gain_true/gain_nominal (calibrated)
     saturate: bool = True  # clamp the command to +-robot torque limits
     delay_samples: int = 1  # whole control periods between a command and its application
     reflected_inertia_kg_m2: tuple = (0.02, 0.02, 0.02)  # rotor inertia x gear^2 (armature)
@@ -119,7 +119,7 @@ class DisturbanceConfig:
     """Smooth band-limited random joint torque: a sum of sines per joint."""
 
     enabled: bool = True
-    rms_nm: tuple = (0.3, 0.3, 0.15)  # RMS torque per joint
+    rms_nm: tuple = (0.6, 0.6, 0.3)  # RMS torque per joint (calibrated)
     band_hz: tuple = (0.1, 2.0)  # component frequencies drawn uniformly in this band
     n_components: int = 8  # sines per joint
 

@@ -51,7 +51,7 @@ def test_config_rejects_unknown_keys_and_bad_values(tmp_path):
     with pytest.raises(RealismError, match="sign_function"):
         UncertaintyConfig.from_mapping({"friction": {"sign_function": "sigmoid"}})
     with pytest.raises(RealismError, match="empty_mass_kg"):
-        UncertaintyConfig.from_mapping({"payload": {"empty_mass_kg": 0.5}})
+        UncertaintyConfig.from_mapping({"payload": {"empty_mass_kg": 0.7}})  # above the full bottle
     bad = tmp_path / "sim.yaml"
     bad.write_text(yaml.safe_dump({"simulator": {}, "uncertanity": {}}))
     with pytest.raises(RealismError, match="unknown top-level"):
@@ -175,7 +175,7 @@ def test_disturbance_phasor_matches_formula_and_rms():
     samples = np.array([dist.next() for _ in range(100_000)])  # 200 s
     np.testing.assert_allclose(samples[-1], dist.torque_at(1.0 + 0.002 * 99_999), atol=1e-9)
     rms = np.sqrt((samples**2).mean(axis=0))
-    np.testing.assert_allclose(rms, [[0.3, 0.3, 0.15]] * 2, rtol=0.1)
+    np.testing.assert_allclose(rms, [list(UncertaintyConfig().disturbance.rms_nm)] * 2, rtol=0.1)
     assert np.all(trials.disturbance_frequency_hz >= 0.1) and np.all(trials.disturbance_frequency_hz <= 2.0)
     # Band-limited: sample-to-sample change bounded by 2 pi f_max A_sum T_s.
     bound = 2 * np.pi * 2.0 * trials.disturbance_amplitude_nm.sum(axis=-1) * 0.002

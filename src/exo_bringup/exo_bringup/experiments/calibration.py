@@ -79,13 +79,28 @@ BASE_SMOOTHING_VELOCITY_RAD_S = 0.05
 BASELINE_COMMAND_GAIN_NM_PER_UNIT = 10.0
 
 
+#: sim.yaml's values before the calibration, for the knobs the calibration changed.
+PRE_CALIBRATION = {
+    "payload.mass_range_kg": (0.4, 0.65),
+    "payload.drink_loss_range_kg": (0.10, 0.25),
+    "human.mass_perturbation": 0.15,
+    "human.com_perturbation": 0.15,
+    "actuator.gain_error": 0.10,
+    "disturbance.rms_nm": (0.3, 0.3, 0.15),
+}
+
+
 def baseline_uncertainty():
-    """The realism settings the search starts from: exo_sim's documented defaults, which
-    were sim.yaml's values before the calibration (test_sim_yaml_equals_documented_defaults
-    held then). Re-running the search therefore reproduces docs/calibration.md's numbers."""
+    """The realism settings the search starts from: exo_sim's dataclass defaults with the
+    calibrated knobs set back to their pre-calibration values (PRE_CALIBRATION), i.e.
+    sim.yaml as it was. Re-running the search reproduces docs/calibration.md's numbers."""
     from exo_sim.realism import UncertaintyConfig
 
-    return UncertaintyConfig()
+    config = UncertaintyConfig()
+    for key, value in PRE_CALIBRATION.items():
+        block, name = key.split(".")
+        config = replace(config, **{block: replace(getattr(config, block), **{name: value})})
+    return config
 
 
 def baseline_model():

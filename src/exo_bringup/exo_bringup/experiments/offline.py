@@ -79,6 +79,12 @@ class OfflineResult:
     time_s: np.ndarray
     fields: dict
     payload_kg: np.ndarray  # (N, B)
+    safety_states: tuple = ()  # final supervisor state per trial ("ok", "fault", ...): faults latch
+    safety_counters: dict | None = None  # the supervisor's event counters (all trials)
+
+    def faulted(self) -> np.ndarray:
+        """(B,) bool: trials whose safety supervisor left "ok" (velocity trip, limits, ...)."""
+        return np.array([state != "ok" for state in self.safety_states], dtype=bool)
 
     def rmse(self) -> np.ndarray:
         """Root mean square tracking error per trial and joint over the whole task, (B, 3) rad."""
@@ -258,7 +264,18 @@ def run_task_offline(
             progress(k / steps)
     if progress is not None:
         progress(1.0)
-    return OfflineResult(loaded.name, controller, gravity, seeds, times, fields, payload)
+    status = ctrl.status
+    return OfflineResult(
+        loaded.name,
+        controller,
+        gravity,
+        seeds,
+        times,
+        fields,
+        payload,
+        safety_states=tuple(status.trial_states),
+        safety_counters=dict(status.counters),
+    )
 
 
 def _trajectories(task):

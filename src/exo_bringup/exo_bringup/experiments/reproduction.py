@@ -1,7 +1,7 @@
 """Regenerate REPRODUCTION.md: every number the paper reports beside the project's.
 
     python -m exo_bringup.experiments.reproduction [--out REPRODUCTION.md] [--work DIR]
-        [--reuse] [--trials 12] [--time-scale 1] [--skip-tuning] [--jobs J]
+        [--reuse] [--trials 12] [--time-scale 1] [--skip-tuning] [--skip-benchmark]
 
 Runs (or, with --reuse, reads from DIR when present) the experiments behind the report:
 
@@ -32,7 +32,7 @@ import numpy as np
 
 from exo_planning.robot_model import ACTUATED_JOINTS
 
-from .table3 import METHOD_NAMES, METHODS, PAPER_JOINT_NUMBER, ProgressBar
+from .table3 import METHOD_NAMES, METHODS, PAPER_JOINT_NUMBER, PAPER_TABLE_III, ProgressBar
 
 JN = PAPER_JOINT_NUMBER
 
@@ -122,6 +122,23 @@ def _table3_section(doc: dict) -> list:
                 f"{_f(p['variance_column'])} | {_f(s['min'])} | {_f(s['max'])} | {_f(s['mean'])} | "
                 f"{_f(s['range'])} | {s['variance']:.2e} | {s['mean'] / p['mean']:.2f} |"
             )
+    faulted = doc.get("faulted_trials")
+    if faulted is not None:
+        bad = {m: n for m, n in faulted.items() if n}
+        lines += [
+            "",
+            "Safety supervisor: "
+            + (
+                "every trial stayed in state ok (no velocity trip, no limit)."
+                if not bad
+                else "trials that left state ok (kept in the statistics; the hardware would have stopped too): "
+                + ", ".join(
+                    f"{METHODS[m]['label']}: {n} ({', '.join(sorted(set(doc['safety_states'][m]) - {'ok'}))})"
+                    for m, n in bad.items()
+                )
+                + "."
+            ),
+        ]
     lines += [
         "",
         'The paper\'s "Variance of RMSE" column equals max - min in all twelve rows (e.g. '
@@ -408,7 +425,7 @@ def build_report(
         f"(commit {meta['commit']}); do not edit by hand. Inputs: {meta['inputs']}.",
         "",
     ]
-    lines += discussion_summary(table3_doc, benchmark_doc, tuning_doc, model, unc, analysis)
+    lines += discussion_summary(table3_doc, benchmark_doc, tuning_doc, model, unc, analysis, alt_doc, alt_gain)
     if table3_doc:
         lines += _table3_section(table3_doc)
         lines += _claims_section(claim_checks(table3_doc))
@@ -417,7 +434,7 @@ def build_report(
         lines += [
             f"Fig. 8: {meta.get('fig8', 'fig8_rmse.png')} (regenerated with the table). Wall time of the "
             f"{table3_doc['settings']['batch']['trials']}-trial experiment: {t['wall_time_s']:.1f} s "
-            f"(CPU {t['cpu_time_s']:.1f} s, {table3_doc['settings']['batch']['jobs']} process(es)); target "
+            f"(CPU {t['cpu_time_s']:.1f} s, one batched run); target "
             f"{t['target_wall_time_s']:g} s {'met' if t['target_met'] else 'missed'}"
             + ("" if t["target_met"] else " (see 'Speed' below)")
             + ".",
@@ -433,7 +450,11 @@ def build_report(
 
 
 # The prose sections are functions of the numbers, so that a regenerated report stays true.
-def discussion_summary(t3, bench, tun, model, unc, analysis) -> list:
+def discussion_summary(t3, bench, tun, model, unc, analysis, alt=None, alt_gain=10.0) -> list:
+    from exo_control.gains import TABLE_II
+
+    g = np.asarray(model.command_gain_nm_per_unit, dtype=float)
+    rho_nm = g * np.array([TABLE_II[j]["rho"] for j in ACTUATED_JOINTS])
     lines = ["## Summary", ""]
     if t3:
         checks = claim_checks(t3)
@@ -446,16 +467,52 @@ def discussion_summary(t3, bench, tun, model, unc, analysis) -> list:
             f"{len(checks)} qualitative claims about the other rows, {held} hold in the simulation "
             "(table below); the FSMC rows are predictions, not fitted."
         )
+        if all(m in t3 for m in METHOD_NAMES):
+            ratio = {
+                m: np.array([t3[m][j]["mean"] / t3["paper"][m][j]["mean"] for j in ACTUATED_JOINTS])
+                for m in METHOD_NAMES[1:]
+            }
+            lines.append(
+                "- The FSMC rows are not reproduced in magnitude: simulated / paper mean RMSE "
+                + "; ".join(f"{METHODS[m]['label']} {r.min():.1f}-{r.max():.1f} x" for m, r in ratio.items())
+                + f". With u worth {g.min():.2g}-{g.max():.2g} N m per unit (what the PD row requires), rho = 0.3-0.8"
+                f" units is {rho_nm.min():.2g}-{rho_nm.max():.2g} N m, too little to hold the arm or the bottle, so"
+                " FSMC's advantage over PD shrinks or reverses."
+            )
+    if alt:
+        checks = claim_checks(alt)
+        held = sum(1 for c in checks if c["simulation"] is True)
+        pd = np.array([alt["pd_full_gc"][j]["mean"] for j in ACTUATED_JOINTS])
+        paper_pd = np.array([alt["paper"]["pd_full_gc"][j]["mean"] for j in ACTUATED_JOINTS])
+        lines.append(
+            f"- Sensitivity, u read as {alt_gain:g} N m per unit: {held} of {len(checks)} claims hold (FSMC beats PD "
+            "clearly), but PD + full then tracks to "
+            + " / ".join(_f(v) for v in pd)
+            + f" rad, {(paper_pd / pd).min():.1f}-{(paper_pd / pd).max():.1f} x better than the paper. No single reading of u reproduces both the PD row and the FSMC"
+            " rows in this plant (see 'What the hardware would have to be like')."
+        )
     if bench:
         pd = bench.get("pd", {})
         if pd:
-            lines.append(
+            text = (
                 "- 2-DOF benchmark: PD error amplitude "
                 + " / ".join(_f(v) for v in pd["no_disturbance"]["amplitude_rad"])
                 + " rad without and "
                 + " / ".join(_f(v) for v in pd["disturbance"]["amplitude_rad"])
                 + " rad with the disturbance (paper: about 0.04 / 0.09 on both joints)."
             )
+            fs = bench.get("fsmc")
+            if fs:
+                r = [
+                    fs[c]["amplitude_rad"][k] / pd[c]["amplitude_rad"][k]
+                    for c in ("no_disturbance", "disturbance")
+                    for k in (0, 1)
+                ]
+                text += (
+                    f" FSMC's error is {min(r):.2f}-{max(r):.2f} x PD's: the paper's \"significantly smaller\" is not"
+                    " reproduced by the faithful law (rho = 5 N m)."
+                )
+            lines.append(text)
     if tun:
         lines.append(
             "- Tuning: ZN on the simulator gives kp = "
@@ -499,8 +556,8 @@ def discussion_differences(t3, bench, tun, model, unc, analysis) -> list:
         "saturates and the PD part carries the rest as a steady error (residual / (G k1)); FSMC's integral action "
         "(S contains k1 int(e)) only helps up to rho G.",
         "3. **Trial-to-trial spread.** The simulator draws the bottle, the human-arm model error, friction, the "
-        "actuator gain and the disturbance per trial. The paper's 12 trials were one user on one robot, so most of "
-        "its model error is the same in every trial; the simulated range is a property of the chosen per-trial "
+        "actuator gain and the disturbance per trial. The paper's 12 trials were, as far as the text says, one "
+        "user (Table IV's subject) on one robot, so most of its model error is the same in every trial; the simulated range is a property of the chosen per-trial "
         "spreads (docs/calibration.md), not a measurement.",
         "4. **Friction is smoothed.** Coulomb friction is tanh(v / v_eps) with v_eps = "
         f"{unc.friction.smoothing_velocity_rad_s:g} rad/s so that the explicit 2 ms step is stable; real "
@@ -509,21 +566,80 @@ def discussion_differences(t3, bench, tun, model, unc, analysis) -> list:
         "",
     ]
     if bench:
-        lines += [
-            "5. **2-DOF benchmark.** The PD rows check the plant and the integration (paper-notes: they reproduce "
-            "about 0.04 / 0.09 rad on joint 1, joint 2 smaller). The paper's FSMC advantage there rests on rho = 5 N m "
-            "against a 100 N m disturbance; the faithful law gives what the table above shows.",
-            "",
-        ]
+        lines += benchmark_discussion(bench)
     if tun:
-        lines += [
-            "6. **Tuning.** The ultimate gain of the simulated loop is set by its only lags (one 2 ms sample of delay, "
-            "the backward-difference derivative) against friction damping, so Ku and Tu differ from what Table II "
-            "implies (Ku = k1 / 0.8, Tu = 8 k2 / k1: 0.16-0.48 s, which points to a much slower loop or more "
-            "compliance on the hardware).",
-            "",
-        ]
+        lines += tuning_discussion(tun)
     return lines
+
+
+def _amp(res, method, case):
+    try:
+        return np.array(res[method][case]["amplitude_rad"], dtype=float)
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def benchmark_discussion(bench) -> list:
+    """Item 5: what the 2-DOF benchmark reproduces, from its results."""
+    pd0, pd1 = _amp(bench, "pd", "no_disturbance"), _amp(bench, "pd", "disturbance")
+    fs0, fs1 = _amp(bench, "fsmc", "no_disturbance"), _amp(bench, "fsmc", "disturbance")
+    as0, as1 = _amp(bench, "asmc", "no_disturbance"), _amp(bench, "asmc", "disturbance")
+    text = "5. **2-DOF benchmark.**"
+    if pd0 is not None and pd1 is not None:
+        text += (
+            f" PD: {pd0[0]:.3f} / {pd1[0]:.3f} rad on joint 1 without / with the disturbance, the paper's \"about 0.04 /"
+            f' 0.09" (the check that plant and integration are right); joint 2 comes out smaller ({pd0[1]:.3f} /'
+            f" {pd1[1]:.3f}), as paper-notes predicts for the textbook arm."
+        )
+    if fs0 is not None and pd0 is not None and fs1 is not None and pd1 is not None:
+        ratio = np.concatenate([fs0 / pd0, fs1 / pd1])
+        verdict = "is not reproduced" if ratio.min() > 0.7 else "is reproduced in part"
+        text += (
+            f" FSMC vs PD: error amplitude ratio {ratio.min():.2f}-{ratio.max():.2f}, so the paper's \"significantly"
+            f' smaller" FSMC error {verdict}: the switching term is bounded by rho = 5 N m while kp e alone is'
+            f" 600 x {pd0[0]:.2f} = {600 * pd0[0]:.0f} N m and the disturbance is 100 N m; with lambda = 200 it"
+            " saturates as soon as |S| > ~0.02 rad/s (lambda S / 2 = 2, an error of ~0.05 mrad through k2 e) and is"
+            " then a constant 5 N m."
+        )
+    if as0 is not None and as1 is not None:
+        text += (
+            f" ASMC (the Slotine-Li stand-in for the unidentified reference [15], recalled textbook gains):"
+            f" {as0[0]:.4f} / {as0[1]:.4f} rad without and {as1[0]:.4f} / {as1[1]:.4f} rad with the disturbance, against"
+            " the paper's 0.0023 / 0.0048 and 0.0061 / 0.01: of the same kind (better than PD) but"
+            f" {np.min(np.concatenate([as0 / [0.0023, 0.0048], as1 / [0.0061, 0.01]])):.0f}-"
+            f"{np.max(np.concatenate([as0 / [0.0023, 0.0048], as1 / [0.0061, 0.01]])):.0f} x larger; [15]'s gains and"
+            " adaptation law are unknown."
+        )
+    return [text, ""]
+
+
+def tuning_discussion(tun) -> list:
+    """Item 6: the tuning result against Table II, from tuning.json."""
+    joints = [j for j in ACTUATED_JOINTS if j in tun["ultimate_gain_units_per_rad"]]
+    if not joints:
+        return []
+    kp = np.array([tun["gains"][j]["k1"] for j in joints])
+    t2 = np.array([tun["table_ii"][j]["k1"] for j in joints])
+    tu = np.array([tun["ultimate_period_s"][j] for j in joints])
+    tu2 = np.array([tun["table_ii_implied_zn"][j]["Tu_s"] for j in joints])
+    fin = np.array([tun["final_task_rmse_rad"][j] for j in joints])
+    best = np.array([min(v[j][2] for v in PAPER_TABLE_III.values()) for j in joints])
+    return [
+        "6. **Tuning.** On the simulator the ZN step test finds ultimate periods of "
+        + " / ".join(f"{v:.3g}" for v in tu)
+        + " s, where Table II implies "
+        + " / ".join(f"{v:.2g}" for v in tu2)
+        + " s (Tu = 8 k2 / k1), and gains "
+        + f"{(kp / t2).min():.0f}-{(kp / t2).max():.0f} x Table II's. The simulated loop's only lags are one 2 ms "
+        "sample of delay and the backward-difference derivative, against friction damping, so it tolerates far "
+        "higher gains; with them the drinking task is tracked to "
+        + " / ".join(f"{v:.4f}" for v in fin)
+        + f" rad, {(best / fin).min():.1f}-{(best / fin).max():.1f} x better than the paper's best row. The paper's slow ultimate periods point to a loop with "
+        "tens of ms of delay (the laptop-Arduino serial link, filtering) or a compliant transmission and human "
+        "coupling, which limit the gains. rho rises while the RMSE keeps improving because, with G as calibrated, "
+        "rho G (the bound of the integral action) stays below the uncompensated torques.",
+        "",
+    ]
 
 
 def hardware_conditions(model, analysis) -> list:
@@ -531,25 +647,38 @@ def hardware_conditions(model, analysis) -> list:
 
     load = analysis["gravity"]
     rho = np.array([TABLE_II[j]["rho"] for j in ACTUATED_JOINTS])
+    k1 = np.array([TABLE_II[j]["k1"] for j in ACTUATED_JOINTS])
     need = load["none"] / rho
+    g = np.asarray(model.command_gain_nm_per_unit, dtype=float)
+    pd_mean = np.array([PAPER_TABLE_III["pd_full_gc"][j][2] for j in ACTUATED_JOINTS])
+    torque = pd_mean * k1 * need
     return [
         "## What the hardware would have to be like for the paper's numbers to hold",
         "",
+        "All four rows of Table III with Table II's gains need, together:",
+        "",
         "- **A driver unit worth at least "
         + " / ".join(f"{v:.2g}" for v in need)
-        + " N m (joints 1 / 3 / 4)**, so that rho G covers the uncompensated holding torque: otherwise FSMC "
-        "without gravity compensation cannot reach 0.01 rad at all. With that G, PD's kp G is "
-        + " / ".join(f"{v:.3g}" for v in need * np.array([TABLE_II[j]["k1"] for j in ACTUATED_JOINTS]))
-        + " N m/rad, and a 0.03-0.045 rad PD error then needs an uncompensated torque of several N m that FSMC's "
-        "bounded integral action removes but PD does not: large joint friction or stiction (geared drives with "
-        "several N m of breakaway torque), the human arm's passive resistance, or a compliant cuff/strap "
-        "coupling. A bottle and a +-15 % human-arm model error alone are too small against that stiffness.",
-        "- **Or the paper's PD and FSMC rows were not obtained with the same u scaling** (e.g. gains retuned "
-        "on the hardware beyond Table II), in which case no single plant reproduces both.",
-        "- **A slow inner loop**: Table II's ZN gains imply ultimate periods of 0.16-0.48 s, i.e. tens of ms of "
-        "loop delay or a soft transmission; a 2 ms loop with a stiff drive (this simulator) oscillates much faster.",
-        "- **Small trial-to-trial variation**: Table III's PD range is 15-36 % of the mean; the trials repeat one "
-        "user, one robot and one bottle, so the error is mostly systematic.",
+        + " N m (joints 1 / 3 / 4)**, so that rho G covers the holding torque FSMC must supply without "
+        "compensation (max over the task's poses, with a 0.65 kg bottle: "
+        + " / ".join(f"{v:.2g}" for v in load["none"])
+        + " N m); below that FSMC alone cannot get near 0.01 rad. The calibrated G (from the PD row) is "
+        + f"{(need / g).min():.1f}-{(need / g).max():.1f} x smaller, which is why the simulated FSMC rows fail.",
+        "- **With such a G, PD's stiffness k1 G is "
+        + " / ".join(f"{v:.3g}" for v in need * k1)
+        + " N m/rad, so its 0.033 / 0.045 / 0.039 rad RMSE needs an RMS uncompensated torque of about "
+        + " / ".join(f"{v:.2g}" for v in torque)
+        + " N m that is the same in every trial** (the PD range is only 15-36 % of the mean) **and that FSMC's bounded "
+        "integral action removes** (it is below rho G). Candidates: a gravity model that is wrong by that much (the "
+        "real links with motors and brackets heavier than Table IV's masses, COM not where assumed: the paper's "
+        "own section V.A), joint friction or stiction of a few N m in geared drives, the passive user's joint "
+        "stiffness. The simulator's bottle (0.77 / 2.8 / 2.2 N m at most, only while held) and per-trial model "
+        "errors are too small for that at G = 10 (its PD row is then several times too good, sensitivity table).",
+        "- **Or the rows were not obtained with one u scaling** (gains retuned on the hardware beyond Table II), "
+        "in which case no single plant reproduces them all.",
+        "- **A slow loop**: Table II's ZN gains imply ultimate periods of 0.16-0.48 s, i.e. tens of ms of loop "
+        "delay or a soft transmission; a 2 ms loop with a stiff drive (this simulator) oscillates faster and "
+        "tolerates an order of magnitude more gain (tuning above).",
         "",
     ]
 
@@ -587,7 +716,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reuse", action="store_true", help="read existing results in --work instead of re-running")
     p.add_argument("--trials", type=int, default=12)
     p.add_argument("--time-scale", type=float, default=1.0)
-    p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--benchmark-duration", type=float, default=10.0)
     p.add_argument("--skip-tuning", action="store_true")
     p.add_argument("--skip-sensitivity", action="store_true", help="no Table III run with G = 10 N m/unit")
@@ -615,7 +743,7 @@ def main(argv=None) -> int:
     if t3_doc is None:
         t3_dir.mkdir(parents=True, exist_ok=True)
         bar = None if args.quiet else ProgressBar("table3")
-        res = t3mod.run_table3(args.trials, 0, args.time_scale, jobs=args.jobs, progress=bar)
+        res = t3mod.run_table3(args.trials, 0, args.time_scale, progress=bar)
         t3_doc = t3mod.table3_json(res)
         (t3_dir / "table3.json").write_text(json.dumps(t3_doc, indent=2) + "\n")
         t3mod.plot_fig8(t3_doc, t3_dir / "fig8_rmse.png")
@@ -632,7 +760,7 @@ def main(argv=None) -> int:
             a_dir.mkdir(parents=True, exist_ok=True)
             alt_model = replace(load_robot_model(), command_gain_nm_per_unit=np.full(3, alt_gain))
             bar = None if args.quiet else ProgressBar(f"table3, G = {alt_gain:g}")
-            res = t3mod.run_table3(args.trials, 0, args.time_scale, jobs=args.jobs, progress=bar, model=alt_model)
+            res = t3mod.run_table3(args.trials, 0, args.time_scale, progress=bar, model=alt_model)
             alt_doc = t3mod.table3_json(res)
             (a_dir / "table3.json").write_text(json.dumps(alt_doc, indent=2) + "\n")
         inputs.append(str(a_dir / "table3.json"))
