@@ -368,9 +368,12 @@ def test_watchdog_trips_to_safe_torque_and_rebases_on_resume(ros_node, tmp_path)
         for cmd in watchdog_cmds:
             assert list(cmd.effort) == safe.effort_nm.tolist()
         # The hold torque, independently: gravity compensation of the last state plus the PD
-        # toward the trip pose (zero error), i.e. tau_g - gain * k2 * dq (N m).
+        # toward the trip pose (zero error), i.e. tau_g - command gain * k2 * dq (N m).
         k2 = np.asarray(load_gains().k2)
-        expected = np.asarray(last_cs.gravity_torque) - 10.0 * k2 * np.asarray(last_cs.velocity)
+        from exo_planning.robot_model import load_robot_model
+
+        gain = np.asarray(load_robot_model().command_gain_nm_per_unit)
+        expected = np.asarray(last_cs.gravity_torque) - gain * k2 * np.asarray(last_cs.velocity)
         np.testing.assert_allclose(watchdog_cmds[-1].effort, expected, rtol=0, atol=1e-9)
         assert np.max(np.abs(np.asarray(watchdog_cmds[-1].effort) - last_cmd.effort)) > 1e-3
 
