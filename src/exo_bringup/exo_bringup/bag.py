@@ -31,22 +31,10 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from exo_control.controller import CONTROLLER_STATE_FIELDS
+
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_DATA_END = 1, 2, 3, 4, 5, 6, 15
-
-CONTROLLER_STATE_FIELDS = (
-    "reference_position",
-    "reference_velocity",
-    "position",
-    "velocity",
-    "error",
-    "error_rate",
-    "sliding_surface",
-    "equivalent_control",
-    "switching_control",
-    "gravity_torque",
-    "effort",
-)
 
 
 class BagError(Exception):

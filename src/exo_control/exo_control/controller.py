@@ -60,12 +60,30 @@ from .safety import SafetyStatus, SafetySupervisor
 
 __all__ = [
     "ASMC_REASON",
+    "CONTROLLER_STATE_FIELDS",
     "ControlOutput",
     "ControllerInputError",
     "GainError",
     "JointController",
     "ModeError",
 ]
+
+#: The per-joint fields of exo_msgs/ControllerState, which ControlOutput carries under the
+#: same names: the contract of the controller node, the recorder, the analysis and the
+#: offline runner.
+CONTROLLER_STATE_FIELDS = (
+    "reference_position",
+    "reference_velocity",
+    "position",
+    "velocity",
+    "error",
+    "error_rate",
+    "sliding_surface",
+    "equivalent_control",
+    "switching_control",
+    "gravity_torque",
+    "effort",
+)
 
 #: Why the exoskeleton refuses the adaptive sliding mode controller.
 ASMC_REASON = "asmc needs the plant's regressor, which exists only for the 2-DOF benchmark"

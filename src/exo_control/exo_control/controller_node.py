@@ -40,7 +40,7 @@ from std_msgs.msg import Bool
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
-from exo_control.controller import ControllerInputError, JointController, ModeError
+from exo_control.controller import CONTROLLER_STATE_FIELDS, ControllerInputError, JointController, ModeError
 from exo_control.gains import GainError, load_gains
 from exo_control.reference import ReferenceQueue, ReferenceQueueError, segment_from_points
 from exo_msgs.msg import ControllerState, JointCommand
@@ -51,19 +51,6 @@ from exo_planning.trajectory import TrajectoryError
 #: ROS parameter name of each gain: <joint>.<gain> (lambda is a Python keyword, so the
 #: law's argument is called lam; the parameter keeps the paper's name).
 GAIN_PARAMETERS = {"k1": "k1", "k2": "k2", "rho": "rho", "lambda": "lam"}
-CONTROLLER_FIELDS = (
-    "reference_position",
-    "reference_velocity",
-    "position",
-    "velocity",
-    "error",
-    "error_rate",
-    "sliding_surface",
-    "equivalent_control",
-    "switching_control",
-    "gravity_torque",
-    "effort",
-)
 
 
 def stamp_seconds(stamp) -> float:
@@ -206,7 +193,7 @@ class JointControllerNode(Node):
         self._cmd_pub.publish(cmd)
         state = self._state_msg
         state.header.stamp = stamp
-        for name in CONTROLLER_FIELDS:
+        for name in CONTROLLER_STATE_FIELDS:
             setattr(state, name, getattr(out, name).tolist())
         state.controller = out.controller
         state.gravity = out.gravity_mode

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from exo_control.controller import JointController
+from exo_control.controller import CONTROLLER_STATE_FIELDS, JointController
 from exo_control.gains import load_gains
 from exo_control.reference import ReferenceQueue, segment_from_points, spline_points_ns
 from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
@@ -46,19 +46,7 @@ from exo_sim.scene import GloveSchedule, apply_scene, task_scene
 from exo_sim.simulator import ExoSimulator, load_sim_config
 
 #: ControllerState fields recorded per step, (N, B, 3) each.
-RECORDED = (
-    "reference_position",
-    "reference_velocity",
-    "position",
-    "velocity",
-    "error",
-    "error_rate",
-    "sliding_surface",
-    "equivalent_control",
-    "switching_control",
-    "gravity_torque",
-    "effort",
-)
+RECORDED = CONTROLLER_STATE_FIELDS
 
 
 def ros_time(seconds: float) -> float:
