@@ -116,14 +116,17 @@ RECORDED_FROM_START = ("/joint_states", "/exo/joint_commands", "/exo/controller_
 
 def _recorder_ready(node, options) -> bool:
     """True when recording is off, or the recorder subscribes to every topic that must be
-    recorded from the first cycle (it discovers topics by polling the graph)."""
+    recorded from the first cycle and has a publisher (it discovers topics by polling the
+    graph)."""
     if not options.record:
         return True
     try:
         subscribed = {name for name, _ in node.get_subscriber_names_and_types_by_node("recorder", "/")}
     except Exception:  # the recorder is not in the graph yet
         return False
-    return set(RECORDED_FROM_START) <= subscribed
+    # A topic nobody publishes yet (no /clock on hardware) cannot be subscribed to.
+    offered = {topic for topic in RECORDED_FROM_START if node.count_publishers(topic) > 0}
+    return bool(offered) and offered <= subscribed
 
 
 def run_task(args) -> int:
