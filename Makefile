@@ -14,7 +14,7 @@ SYSTEM_ROS := $(wildcard /opt/ros/jazzy/setup.bash)
 ENV := source $(ROOT)/tools/env.sh
 PKG_SOURCES := $(shell find src -type f \( -name '*.py' -o -name '*.msg' -o -name '*.srv' -o -name '*.action' -o -name '*.xml' -o -name '*.txt' -o -name '*.yaml' -o -name '*.cfg' -o -name '*.json' -o -name '*.md' \) -not -path '*/__pycache__/*' 2>/dev/null)
 
-.PHONY: setup build test lint format demo freeze clean firmware-tools browser
+.PHONY: setup build test lint format demo freeze clean firmware-tools browser bench
 
 setup: $(VENV)/.deps-installed install/.built firmware-tools browser
 
@@ -56,12 +56,12 @@ browser:
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; }
 
 lint: $(VENV)/.deps-installed
-	$(VENV)/bin/ruff check src test tools
-	$(VENV)/bin/ruff format --check src test tools
+	$(VENV)/bin/ruff check src test tools bench
+	$(VENV)/bin/ruff format --check src test tools bench
 
 format: $(VENV)/.deps-installed
-	$(VENV)/bin/ruff format src test tools
-	$(VENV)/bin/ruff check --fix src test tools
+	$(VENV)/bin/ruff format src test tools bench
+	$(VENV)/bin/ruff check --fix src test tools bench
 
 test: setup
 	$(ENV) && tools/run_tests.sh
@@ -77,6 +77,10 @@ freeze:
 	  echo "# Update with: make freeze"; cat requirements/constraints.txt.new; } > requirements/constraints.txt
 	rm requirements/constraints.txt.new
 
+
+# Benchmarks (not part of `make test`): docs/benchmarks.md.
+bench: setup
+	$(ENV) && python bench/run_all.py
 
 clean:
 	rm -rf build install log

@@ -7,8 +7,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 echo "== ruff (lint + format check)"
-ruff check src test tools
-ruff format --check src test tools
+ruff check src test tools bench
+ruff format --check src test tools bench
 
 if [ -f firmware/Makefile ]; then
   echo "== firmware (host tests against the shared vectors, Cortex-M3 cross-build)"

@@ -1,0 +1,163 @@
+"""Lockstep closed loop: sim_node + joint_controller (+ recorder) as separate processes.
+
+Runs the ping-pong first (bench/pingpong.py, same script run, same machine load), then the
+lockstep loop for --duration s of wall time. cycles/s = delta sim steps / delta wall time
+between the first and the last /diagnostics of exo_sim; ratio = cycles/s / ping-pong round
+trips/s (one lockstep cycle is one DDS hop each way, like one ping-pong round trip).
+Target: ratio >= 0.8.
+Usage: python bench/lockstep.py [--duration 20] [--pingpong-duration 10] [--no-recorder] [--profile]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from _common import CONTROLLER, RECORDER, SIM_NODE, diagnostics_values, spawn, stop, write_result  # noqa: E402
+from pingpong import run_pingpong  # noqa: E402
+
+TARGET_RATIO = 0.8
+
+
+def sim_command(mode: str, period_s: float) -> list:
+    return [
+        SIM_NODE,
+        "--ros-args",
+        "-p",
+        f"mode:={mode}",
+        "-p",
+        f"control_period_s:={period_s}",
+        "-p",
+        "autostart:=true",
+        "-p",
+        "diagnostics_period_s:=1.0",
+    ]
+
+
+def controller_command() -> list:
+    return [CONTROLLER, "--ros-args", "-p", "use_sim_time:=true"]
+
+
+def collect_diagnostics(duration_s: float, startup_timeout_s: float = 60.0, on_node=None):
+    """Spins a node on /diagnostics until duration_s after the first exo_sim status with steps > 0.
+
+    Returns the list of (receive monotonic time, values) of exo_sim statuses after the start.
+    on_node(node) may add more subscriptions before spinning.
+    """
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    own = not rclpy.ok()
+    if own:
+        rclpy.init()
+    node = rclpy.create_node("bench_diagnostics")
+    seen = []
+    node.create_subscription(
+        DiagnosticArray, "/diagnostics", lambda m: seen.append((time.monotonic(), diagnostics_values(m))), 10
+    )
+    if on_node is not None:
+        on_node(node)
+    try:
+        deadline = time.monotonic() + startup_timeout_s
+        started = None
+        while True:
+            rclpy.spin_once(node, timeout_sec=0.05)
+            now = time.monotonic()
+            if started is None:
+                if any(int(v.get("steps", "0")) > 0 for _, v in seen):
+                    started = now
+                elif now > deadline:
+                    raise RuntimeError(f"exo_sim did not start stepping within {startup_timeout_s} s")
+            elif now - started >= duration_s:
+                break
+    finally:
+        node.destroy_node()
+        if own:
+            rclpy.try_shutdown()
+    return [(t, v) for t, v in seen if int(v.get("steps", "0")) > 0]
+
+
+def rate_from(diags) -> dict:
+    (_, first), (_, last) = diags[0], diags[-1]
+    steps = int(last["steps"]) - int(first["steps"])
+    wall = float(last["wall_time_s"]) - float(first["wall_time_s"])
+    out = {
+        "steps": steps,
+        "wall_s": round(wall, 3),
+        "cycles_per_s": round(steps / wall, 1) if wall > 0 else None,
+        "final": last,
+    }
+    return out
+
+
+def profiled(cmd: list, module: str, out: Path) -> list:
+    """cmd (an installed node) run as `python -m cProfile -o out -m module` with the same ROS args."""
+    return [sys.executable, "-m", "cProfile", "-o", out, "-m", module, *cmd[1:]]
+
+
+def top_functions(prof: Path, n: int = 12) -> list:
+    """The n functions with the most cumulative time in a cProfile file, as short strings."""
+    import pstats
+
+    stats = pstats.Stats(str(prof))
+    rows = sorted(stats.stats.items(), key=lambda kv: kv[1][3], reverse=True)
+    out = []
+    for (file, line, func), (_, calls, tottime, cumtime, _) in rows[:n]:
+        out.append(f"{cumtime:8.2f}s cum {tottime:7.2f}s own {calls:8d} calls  {Path(file).name}:{line} {func}")
+    return out
+
+
+def run_lockstep(duration_s: float, recorder: bool, period_s: float = 0.002, profile: bool = False) -> dict:
+    logs = Path(tempfile.mkdtemp(prefix="bench-lockstep-"))
+    sim, ctrl = sim_command("lockstep", period_s), controller_command()
+    if profile:
+        sim = profiled(sim, "exo_sim.sim_node", logs / "sim.prof")
+        ctrl = profiled(ctrl, "exo_control.controller_node", logs / "ctrl.prof")
+    procs = [spawn(sim, logs / "sim.log"), spawn(ctrl, logs / "ctrl.log")]
+    if recorder:
+        procs.append(spawn([RECORDER, "--ros-args", "-p", f"output_dir:={logs / 'bag'}"], logs / "recorder.log"))
+    try:
+        diags = collect_diagnostics(duration_s)
+    finally:
+        stop(procs)
+    if len(diags) < 2:
+        raise RuntimeError(f"fewer than 2 diagnostics with steps > 0 (logs in {logs})")
+    result = {"recorder": recorder, "logs": str(logs), **rate_from(diags)}
+    if profile:
+        for name in ("sim", "ctrl"):
+            if (logs / f"{name}.prof").exists():
+                result[f"profile_{name}"] = top_functions(logs / f"{name}.prof")
+    return result
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--duration", type=float, default=20.0, help="s of lockstep loop (wall)")
+    p.add_argument("--pingpong-duration", type=float, default=10.0)
+    p.add_argument("--no-recorder", action="store_true", help="without the recorder")
+    p.add_argument("--profile", action="store_true", help="run sim and controller under cProfile (slower)")
+    args = p.parse_args(argv)
+    pingpong = run_pingpong(args.pingpong_duration)
+    loop = run_lockstep(args.duration, recorder=not args.no_recorder, profile=args.profile)
+    ratio = loop["cycles_per_s"] / pingpong["round_trips_per_s"] if pingpong["round_trips_per_s"] else None
+    write_result(
+        "lockstep",
+        {
+            "pingpong": pingpong,
+            "lockstep": loop,
+            "ratio": round(ratio, 3) if ratio is not None else None,
+            "target_ratio": TARGET_RATIO,
+            "target_met": ratio is not None and ratio >= TARGET_RATIO,
+        },
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
