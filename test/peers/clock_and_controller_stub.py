@@ -34,10 +34,10 @@ from std_msgs.msg import Bool
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
-from exo_control.reference import ReferenceQueue
+from exo_control.reference import ReferenceQueue, segment_from_trajectory_msg
 from exo_msgs.msg import ControllerState, GloveCommand
 from exo_planning.robot_model import ACTUATED_JOINTS
-from exo_planning.task_sequencer_node import msg_to_spline, seconds_to_stamp, stamp_to_seconds
+from exo_planning.task_sequencer_node import seconds_to_stamp, stamp_to_seconds
 
 #: Order of the joints in the published ControllerState (not ACTUATED_JOINTS on purpose).
 STATE_ORDER = ("elbow_flexion", "shoulder_abduction", "shoulder_flexion")
@@ -75,7 +75,7 @@ class ControllerStub(Node):
         self.create_timer(args.period, self._step)
 
     def _on_trajectory(self, msg: JointTrajectory):
-        spline = msg_to_spline(msg)
+        spline, _ = segment_from_trajectory_msg(msg, ACTUATED_JOINTS)
         stamp = stamp_to_seconds(msg.header.stamp)
         with self._lock:
             self._records["trajectories"].append(

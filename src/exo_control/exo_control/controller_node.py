@@ -13,7 +13,8 @@ Interfaces (docs/interfaces.md):
 
 All mathematics is exo_control.controller.JointController (ROS-free), the same object the
 offline experiment runner uses; trajectory messages become references through
-exo_control.reference.segment_from_points, as in the offline runner. The watchdog runs on
+exo_control.reference.segment_from_trajectory_msg (built on segment_from_points, which the
+offline runner uses too). The watchdog runs on
 the steady (wall) clock: sim time stops when the simulator stops, so it cannot tell that
 states stopped arriving.
 
@@ -42,7 +43,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from exo_control.controller import CONTROLLER_STATE_FIELDS, ControllerInputError, JointController, ModeError
 from exo_control.gains import GainError, load_gains
-from exo_control.reference import ReferenceQueue, ReferenceQueueError, segment_from_points
+from exo_control.reference import ReferenceQueue, ReferenceQueueError, segment_from_trajectory_msg
 from exo_msgs.msg import ControllerState, JointCommand
 from exo_msgs.srv import SetControlMode
 from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
@@ -224,31 +225,11 @@ class JointControllerNode(Node):
             self._reference.add(segment, start_now)
 
     def _segment_from_msg(self, msg: JointTrajectory):
-        names = list(msg.joint_names)
-        if sorted(names) != sorted(ACTUATED_JOINTS):
-            raise ValueError(f"joint_names must be {list(ACTUATED_JOINTS)}, got {names}")
-        if not msg.points:
-            raise ValueError("no points")
-        order = [names.index(j) for j in ACTUATED_JOINTS]
-        times_ns, q, dq, ddq = [], [], [], []
-        for i, point in enumerate(msg.points):
-            if len(point.positions) != len(names):
-                raise ValueError(f"point {i}: {len(point.positions)} positions for {len(names)} joints")
-            for field in ("velocities", "accelerations"):
-                if len(getattr(point, field)) not in (0, len(names)):
-                    raise ValueError(f"point {i}: {len(getattr(point, field))} {field} for {len(names)} joints")
-            times_ns.append(point.time_from_start.sec * 1_000_000_000 + point.time_from_start.nanosec)
-            q.append([point.positions[k] for k in order])
-            dq.append([point.velocities[k] for k in order] if len(point.velocities) else [0.0] * 3)
-            ddq.append([point.accelerations[k] for k in order] if len(point.accelerations) else [0.0] * 3)
-        positions = np.asarray(q, dtype=float)
-        if not np.all(np.isfinite(positions)):
-            raise ValueError("a point has a non-finite position")
+        segment, start_now = segment_from_trajectory_msg(msg, ACTUATED_JOINTS)
         lower, upper = self._model.position_limits_rad[:, 0], self._model.position_limits_rad[:, 1]
-        if np.any(positions < lower) or np.any(positions > upper):
+        if np.any(segment.positions < lower) or np.any(segment.positions > upper):
             raise ValueError("a point lies outside the joint position limits")
-        stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        return segment_from_points(stamp_ns, times_ns, positions, dq, ddq), stamp_ns == 0
+        return segment, start_now
 
     # --- modes, gains, e-stop -------------------------------------------------------------
     def _on_set_mode(self, request, response):

@@ -147,3 +147,37 @@ def spline_points_ns(spline):
     stamp_ns = int(round(first * 1e9))
     rel = np.array([int(round((t - first) * 1e9)) for t in spline.times], dtype=np.int64)
     return stamp_ns, rel, spline.positions, spline.velocities, spline.accelerations
+
+
+def segment_from_trajectory_msg(msg, joint_names):
+    """(spline, start_now) from a trajectory_msgs/JointTrajectory (any object with its fields).
+
+    Joints are reordered to ``joint_names``; missing velocities or accelerations are zero;
+    start_now is True for stamp 0 ("start on receipt"). Raises ValueError with the reason
+    for wrong joint names, an empty trajectory, wrong array lengths or a non-finite
+    position. Times go through integer nanoseconds (segment_from_points), so every reader of
+    the message (controller node, test stubs) rebuilds the spline bit for bit.
+    """
+    names = list(msg.joint_names)
+    if sorted(names) != sorted(joint_names):
+        raise ValueError(f"joint_names must be {list(joint_names)}, got {names}")
+    if not msg.points:
+        raise ValueError("no points")
+    order = [names.index(j) for j in joint_names]
+    n = len(joint_names)
+    times_ns, q, dq, ddq = [], [], [], []
+    for i, point in enumerate(msg.points):
+        if len(point.positions) != len(names):
+            raise ValueError(f"point {i}: {len(point.positions)} positions for {len(names)} joints")
+        for field in ("velocities", "accelerations"):
+            if len(getattr(point, field)) not in (0, len(names)):
+                raise ValueError(f"point {i}: {len(getattr(point, field))} {field} for {len(names)} joints")
+        times_ns.append(point.time_from_start.sec * 1_000_000_000 + point.time_from_start.nanosec)
+        q.append([point.positions[k] for k in order])
+        dq.append([point.velocities[k] for k in order] if len(point.velocities) else [0.0] * n)
+        ddq.append([point.accelerations[k] for k in order] if len(point.accelerations) else [0.0] * n)
+    positions = np.asarray(q, dtype=float)
+    if not np.all(np.isfinite(positions)):
+        raise ValueError("a point has a non-finite position")
+    stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+    return segment_from_points(stamp_ns, times_ns, positions, dq, ddq), stamp_ns == 0

@@ -131,3 +131,45 @@ def test_bad_segments_and_times_are_rejected_and_change_nothing():
         queue.sample(float("nan"))
     assert len(queue) == 1
     np.testing.assert_array_equal(queue.sample(1.5)[0], segment.sample(1.5)[0])
+
+
+def test_segment_from_trajectory_msg_reorders_joints_and_rejects_bad_messages():
+    """The one JointTrajectory -> spline conversion (duck-typed: no ROS needed here)."""
+    from types import SimpleNamespace as NS
+
+    from exo_control.reference import segment_from_points, segment_from_trajectory_msg
+
+    joints = ("a", "b", "c")
+
+    def point(t_ns, q, dq=(), ddq=()):
+        return NS(
+            time_from_start=NS(sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000),
+            positions=list(q),
+            velocities=list(dq),
+            accelerations=list(ddq),
+        )
+
+    msg = NS(
+        joint_names=["c", "a", "b"],
+        header=NS(stamp=NS(sec=8, nanosec=500_000_000)),
+        points=[point(0, [3.0, 1.0, 2.0]), point(1_250_000_000, [0.3, 0.1, 0.2], [0.0, 0.0, 0.0])],
+    )
+    spline, start_now = segment_from_trajectory_msg(msg, joints)
+    expected = segment_from_points(
+        8_500_000_000, [0, 1_250_000_000], [[1.0, 2.0, 3.0], [0.1, 0.2, 0.3]], np.zeros((2, 3)), np.zeros((2, 3))
+    )
+    assert not start_now
+    for t in (8.4, 8.5, 9.0, 9.75, 10.0):
+        for got, want in zip(spline.sample(t), expected.sample(t), strict=True):
+            np.testing.assert_array_equal(got, want)
+    msg.header.stamp = NS(sec=0, nanosec=0)
+    assert segment_from_trajectory_msg(msg, joints)[1]
+    for broken, reason in (
+        (NS(joint_names=["a", "b"], header=msg.header, points=msg.points), "joint_names"),
+        (NS(joint_names=list(joints), header=msg.header, points=[]), "no points"),
+        (NS(joint_names=list(joints), header=msg.header, points=[point(0, [1.0, 2.0])]), "positions"),
+        (NS(joint_names=list(joints), header=msg.header, points=[point(0, [1.0, 2.0, 3.0], [1.0])]), "velocities"),
+        (NS(joint_names=list(joints), header=msg.header, points=[point(0, [1.0, float("nan"), 3.0])]), "non-finite"),
+    ):
+        with pytest.raises(ValueError, match=reason):
+            segment_from_trajectory_msg(broken, joints)

@@ -81,24 +81,6 @@ def spline_to_msg(spline: JointTrajectorySpline, stamp_s: float) -> JointTraject
     return msg
 
 
-def msg_to_spline(msg: JointTrajectory) -> JointTrajectorySpline:
-    """The inverse of spline_to_msg (joints reordered to ACTUATED_JOINTS; missing velocities
-    and accelerations are zero). Raises ValueError (TrajectoryError) on malformed messages."""
-    names = list(msg.joint_names)
-    if sorted(names) != sorted(ACTUATED_JOINTS):
-        raise ValueError(f"joint_names must be {list(ACTUATED_JOINTS)}, got {names}")
-    order = [names.index(j) for j in ACTUATED_JOINTS]
-    times, q, dq, ddq = [], [], [], []
-    for i, p in enumerate(msg.points):
-        if len(p.positions) != len(names):
-            raise ValueError(f"point {i}: {len(p.positions)} positions for {len(names)} joints")
-        times.append(p.time_from_start.sec + p.time_from_start.nanosec * 1e-9)
-        q.append([p.positions[k] for k in order])
-        dq.append([p.velocities[k] for k in order] if len(p.velocities) == len(names) else [0.0] * 3)
-        ddq.append([p.accelerations[k] for k in order] if len(p.accelerations) == len(names) else [0.0] * 3)
-    return JointTrajectorySpline(times, q, dq, ddq, start_time_s=stamp_to_seconds(msg.header.stamp))
-
-
 @dataclass
 class _Job:
     """One task execution and how it ended. source: action | service | topic."""
