@@ -46,7 +46,7 @@ import numpy as np
 
 from .robot_model import ACTUATED_JOINTS
 from .tasks import Task, TaskError, list_tasks, task_path
-from .trajectory import JointTrajectorySpline, min_jerk_peak_speed, min_jerk_segment
+from .trajectory import JointTrajectorySpline, _finite_array, min_jerk_peak_speed, min_jerk_segment
 
 #: Below this distance (rad, max over joints) the arm counts as at the initial pose.
 APPROACH_TOLERANCE_RAD = 1e-3
@@ -64,15 +64,7 @@ class SequencerError(ValueError):
 
 
 def _finite(value, name: str, shape=None) -> np.ndarray:
-    try:
-        arr = np.array(value, dtype=float)
-    except (TypeError, ValueError):
-        raise SequencerError(f"{name} must be numeric, got {value!r}") from None
-    if shape is not None and arr.shape != shape:
-        raise SequencerError(f"{name} must have shape {shape}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise SequencerError(f"{name} must be finite, got {value!r}")
-    return arr
+    return _finite_array(value, name, shape, error=SequencerError)
 
 
 def _time(value, name: str) -> float:

@@ -23,15 +23,17 @@ class TrajectoryError(ValueError):
     """Malformed trajectory input (shape, NaN/inf, non-increasing times, bad duration)."""
 
 
-def _finite_array(value, name: str, shape=None) -> np.ndarray:
+def _finite_array(value, name: str, shape=None, error: type = TrajectoryError) -> np.ndarray:
+    """value as a float array of the given shape with no NaN or inf; `error` with the reason
+    otherwise (the sequencer passes its own exception class)."""
     try:
         arr = np.array(value, dtype=float)
     except (TypeError, ValueError):
-        raise TrajectoryError(f"{name} must be numeric, got {value!r}") from None
+        raise error(f"{name} must be numeric, got {value!r}") from None
     if shape is not None and arr.shape != shape:
-        raise TrajectoryError(f"{name} must have shape {shape}, got {arr.shape}")
+        raise error(f"{name} must have shape {shape}, got {arr.shape}")
     if not np.all(np.isfinite(arr)):
-        raise TrajectoryError(f"{name} must be finite (no NaN or inf), got {arr!r}")
+        raise error(f"{name} must be finite (no NaN or inf), got {arr!r}")
     return arr
 
 
