@@ -583,6 +583,7 @@ def test_estop_latches_zero_torque_while_plots_stream_and_reset_releases(system,
     wait_text(page, "#safety-state", "^estop")
     wait_text(other, "#safety-state", "^estop")
     wait_text(page, "#estop-msg", "e-stop latched")
+    wait_text(other, "#task-refusal", "^cannot start: e-stop is active")  # the sequencer's TaskStatus.refusal
     # The same e-stop for scripts (and the page's fallback when its control link is down).
     with urllib.request.urlopen(urllib.request.Request(system["url"] + "api/estop", method="POST"), timeout=5) as r:
         answer = json.loads(r.read())
@@ -608,6 +609,7 @@ def test_estop_latches_zero_torque_while_plots_stream_and_reset_releases(system,
     assert listener.wait("states", lambda r: r[3] == "ok", 10.0, since=t1) is not None
     wait_text(page, "#estop-msg", "reset from estop")
     wait_text(other, "#safety-state", "^ok")
+    wait_text(other, "#task-refusal", "^$")
 
 
 # --- stale data ------------------------------------------------------------------------------------

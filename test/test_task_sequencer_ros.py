@@ -151,6 +151,10 @@ class Harness:
             60.0,
         ), self.diagnose()
         self.call(self.home_srv)
+        # The sequencer refuses goals until it has a recent ControllerState (discovery of
+        # the stub's publisher may lag the services): wait until its status says it would
+        # accept one.
+        self.status_where(lambda s: s.refusal == "" and s.state != "running", timeout=60.0)
         self.records()  # start from clean records
 
     def diagnose(self) -> str:
@@ -183,11 +187,12 @@ class Harness:
     def start_task(self, task, scale=SCALE):
         return self.call(self.start, self.StartTask.Request(task=task, time_scale=float(scale)))
 
-    def status_where(self, predicate, timeout=20.0):
+    def status_where(self, predicate, timeout=20.0, since=0):
+        """The latest status (of those from index `since` on) that satisfies `predicate`."""
         found = []
 
         def check():
-            found[:] = [s for s in self.statuses if predicate(s)]
+            found[:] = [s for s in self.statuses[since:] if predicate(s)]
             return bool(found)
 
         assert spin_until(self.node, check, timeout), f"no such status; last {self.statuses[-1:]}\n{self.diagnose()}"
@@ -383,8 +388,10 @@ def test_estop_aborts_and_goals_are_refused_until_the_controller_is_ok(ros_node,
     assert not h.send_goal("drinking").accepted
     assert "reset the controller first" in h.log_containing("rejected goal 'drinking': e-stop is active")
     assert not h.start_task("drinking").accepted
+    assert "reset the controller first" in h.status_where(lambda s: s.refusal.startswith("e-stop is active")).refusal
     h.call(h.reset)
     h.log_containing("reset seen: ready for a new goal")
+    h.status_where(lambda s: s.refusal == "", since=len(h.statuses))
     h.call(h.home_srv)  # the reset holds the pose of the e-stop: back to the task's start
     # 2. The controller's own e-stop (safety_state "estop" in ControllerState).
     handle = h.send_goal("drinking")

@@ -557,10 +557,10 @@ class ConsoleState:
         self.glove = out
 
     def update_task_status(self, status: dict) -> None:
-        """TaskStatus fields: task, phase, phase_index, progress, elapsed, duration, state."""
+        """TaskStatus fields: task, phase, phase_index, progress, elapsed, duration, state, refusal."""
         old = self.task
         self.task = dict(status)
-        if old is None or any(old.get(k) != status.get(k) for k in ("task", "phase", "state")):
+        if old is None or any(old.get(k) != status.get(k) for k in ("task", "phase", "state", "refusal")):
             self._changed()
 
     def update_diagnostics(self, now: float, statuses) -> None:

@@ -297,6 +297,7 @@ class OperatorConsole(Node):
             "elapsed": round(msg.elapsed, 3),
             "duration": round(msg.duration, 3),
             "state": msg.state,
+            "refusal": msg.refusal,
         }
         with self.lock:
             self.state.note_arrival("task_status", time.monotonic())

@@ -519,6 +519,7 @@
     $("task-progress-bar").style.width = `${Math.round(100 * progress)}%`;
     setText($("task-progress"), t ? `${(100 * progress).toFixed(0)} %, ${t.elapsed.toFixed(1)} / ${t.duration.toFixed(1)} s` : "-");
     $("task-cancel").disabled = !(t && t.state === "running");
+    setText($("task-refusal"), t && t.refusal && t.state !== "running" ? `cannot start: ${t.refusal}` : "");
     $("glove-open").disabled = $("glove-close").disabled = Boolean(t && t.state === "running");
     // Glove
     const g = s.glove;

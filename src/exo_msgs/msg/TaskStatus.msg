@@ -15,3 +15,6 @@ float64 elapsed
 float64 duration
 # idle | running | succeeded | canceled | aborted
 string state
+# Why a new goal would be refused now (e-stop, controller fault, a task running, no
+# recent controller state); empty when one would be accepted.
+string refusal

@@ -452,6 +452,7 @@ class TaskSequencer(Node):
             job = self._job
             now = self._now()
             msg.header.stamp = seconds_to_stamp(now)
+            msg.refusal = self._refusal_locked()
             if job is None:
                 msg.state = "idle"
                 return msg
