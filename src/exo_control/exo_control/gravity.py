@@ -35,8 +35,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from exo_planning.kinematics import link_transforms
-
 #: Gravity compensation modes (section V.B).
 GRAVITY_MODES = ("none", "partial", "full")
 _SEGMENT_SETS = {"partial": "exoskeleton", "full": "all"}
@@ -66,32 +64,54 @@ def _mass_moments(model, mode):
     return m_u, mom_u, m_f, mom_f
 
 
-def _gravity_cross_matrix(g) -> np.ndarray:
-    """K with K @ z = g x z, so that z . (r x (m g)) = m r . (K @ z) (scalar triple product)."""
-    return np.array([[0.0, -g[2], g[1]], [g[2], 0.0, -g[0]], [-g[1], g[0], 0.0]])
-
-
 class GravityCompensator:
     """Eq. (23) for one robot model, with the segment mass moments precomputed per mode.
 
     torque(q, mode) is gravity_torque(q, model, mode) without re-reading the model every call
     (the controller's hot path).
+
+    Closed form (a design choice for speed, issue 9; the frames are those of
+    exo_planning.kinematics, Table I: alpha = -pi/2, pi/2, 0, 0, a = 0, 0, L_u, L_f, d = 0).
+    The shoulder joints' axes all pass through the origin, and R_{0,2} = Rz(theta1) Rx(-pi/2)
+    Rz(theta2) Rx(pi/2) has the columns
+
+        r0 = (c1 c2, s1 c2, -s2),  r1 = (-s1, c1, 0),  r2 = z_2 = z_3 = (c1 s2, s1 s2, c2),
+
+    so x_3 = c3 r0 + s3 r1 and x_4 = c34 r0 + s34 r1. With A = sum m_u com_u + L_u sum m_f
+    (the first moment about the shoulder of everything, along x_3) and B = sum m_f com_f (the
+    forearm's about the elbow, along x_4), the first moment about the shoulder is
+    P = a0 r0 + a1 r1 with a0 = A c3 + B c34, a1 = A s3 + B s34, and the holding torques
+    -z . (P x g) = -P . (g x z) reduce, with g_r0 = g . r0 and g_r1 = g . r1, to
+
+        tau_1 = a1 (gx c1 + gy s1) - c2 a0 g_r1            (z_0 = (0, 0, 1))
+        tau_3 = a1 g_r0 - a0 g_r1                           (z_2; r0 . (g x r2) = g . r1)
+        tau_4 = B (s34 g_r0 - c34 g_r1)                     (z_3 = z_2, forearm only)
+
+    This is about ten times faster than chaining the four DH transforms (bench/ and
+    docs/benchmarks.md) and agrees with the gradient of the potential energy computed from
+    forward_kinematics (src/exo_control/test/test_control_gravity.py).
     """
 
     def __init__(self, model):
         self._model = model
-        self._moments = {mode: _mass_moments(model, mode) for mode in _SEGMENT_SETS}
-        self._trial_cache: tuple | None = None  # (modes, moments (B, 1) arrays, "none" mask)
-        self._k = _gravity_cross_matrix(np.asarray(model.gravity_m_s2, dtype=float))
-        self._k_z0 = self._k[:, 2].copy()
-        self._k_t = self._k.T.copy()
+        self._moments = {mode: self._about_joints(model, mode) for mode in _SEGMENT_SETS}
+        self._trial_cache: tuple | None = None  # (modes, (A, B) as (B,) arrays, "none" mask)
+        self._g = tuple(float(v) for v in np.asarray(model.gravity_m_s2, dtype=float))
+        theta2 = float(model.shoulder_rotation_rad)
+        self._c2, self._s2 = float(np.cos(theta2)), float(np.sin(theta2))
+
+    @staticmethod
+    def _about_joints(model, mode) -> tuple:
+        """(A, B) in kg m: the shoulder's first moment along x_3, the elbow's along x_4."""
+        _, mom_u, m_f, mom_f = _mass_moments(model, mode)  # the upper arm's mass acts at its centre
+        return mom_u + m_f * model.link_lengths[0], mom_f
 
     @property
     def model(self):
         return self._model
 
     def _per_trial(self, modes, shape):
-        """Per-trial (m_u, mom_u, m_f, mom_f) as (B, 1) arrays and the (B,) mask of "none"."""
+        """Per-trial (A, B) as (B,) arrays and the (B,) mask of "none"."""
         modes = tuple(modes)
         if len(shape) != 2 or len(modes) != shape[0]:
             raise ValueError(
@@ -102,9 +122,8 @@ class GravityCompensator:
             return cached[1], cached[2]
         for mode in modes:
             check_gravity_mode(mode)
-        zero = (0.0, 0.0, 0.0, 0.0)
-        table = np.array([zero if m == "none" else self._moments[m] for m in modes], dtype=float)
-        moments = tuple(table[:, i : i + 1].copy() for i in range(4))
+        table = np.array([(0.0, 0.0) if m == "none" else self._moments[m] for m in modes], dtype=float)
+        moments = (table[:, 0].copy(), table[:, 1].copy())
         none = np.array([m == "none" for m in modes])
         self._trial_cache = (modes, moments, none)
         return moments, none
@@ -122,31 +141,28 @@ class GravityCompensator:
             raise ValueError(f"gravity_torque: q must have shape (..., 3) (actuated joints), got {q.shape}")
         none = None
         if per_trial:
-            (m_u, mom_u, m_f, mom_f), none = self._per_trial(mode, q.shape)
+            (first_u, first_f), none = self._per_trial(mode, q.shape)
             if none.all():
                 return np.zeros(q.shape)
         elif mode == "none":
             return np.zeros(q.shape)
         else:
-            m_u, mom_u, m_f, mom_f = self._moments[mode]
-        model = self._model
-        frames = link_transforms(model.full_joint_angles(q), model.link_lengths)  # (..., 4, 4, 4)
-        shoulder = frames[..., 1, :3, 3]  # origin of frame 2 (= frames 0, 1 for Table I)
-        elbow = frames[..., 2, :3, 3]  # origin of frame 3
-        x3 = frames[..., 2, :3, 0]  # upper-arm direction
-        x4 = frames[..., 3, :3, 0]  # forearm direction
-        z2 = frames[..., 1, :3, 2]  # shoulder flexion axis
-        z3 = frames[..., 2, :3, 2]  # elbow flexion axis
-        # First moments sum_s m_s (p_s - o_joint) (kg m) about each joint's axis point: frame
-        # 0's origin (joint 1), frame 2's origin (joint 3, the shoulder), the elbow (joint 4).
-        forearm_about_elbow = mom_f * x4
-        about_origin = mom_u * x3 + m_u * shoulder + m_f * elbow + forearm_about_elbow
-        about_shoulder = about_origin - (m_u + m_f) * shoulder
-        # Holding torque = -z . sum_s (p_s x m_s g) = -(sum_s m_s p_s) . (g x z).
+            first_u, first_f = self._moments[mode]
+        gx, gy, gz = self._g
+        c2, s2 = self._c2, self._s2
+        q1, q3 = q[..., 0], q[..., 1]
+        q34 = q3 + q[..., 2]
+        c1, s1 = np.cos(q1), np.sin(q1)
+        c34, s34 = np.cos(q34), np.sin(q34)
+        a0 = first_u * np.cos(q3) + first_f * c34
+        a1 = first_u * np.sin(q3) + first_f * s34
+        g_r1 = gy * c1 - gx * s1
+        g_planar = gx * c1 + gy * s1
+        g_r0 = c2 * g_planar - gz * s2
         out = np.empty(q.shape)
-        out[..., 0] = -(about_origin @ self._k_z0)  # z_0 = (0, 0, 1)
-        out[..., 1] = -(about_shoulder * (z2 @ self._k_t)).sum(axis=-1)
-        out[..., 2] = -(forearm_about_elbow * (z3 @ self._k_t)).sum(axis=-1)
+        out[..., 0] = a1 * g_planar - c2 * a0 * g_r1
+        out[..., 1] = a1 * g_r0 - a0 * g_r1
+        out[..., 2] = first_f * (s34 * g_r0 - c34 * g_r1)
         if none is not None and none.any():
             out[none] = 0.0
         return out
