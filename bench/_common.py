@@ -82,9 +82,9 @@ def stop(procs, timeout_s: float = 5.0) -> None:
             p.wait()
 
 
-def diagnostics_values(msg) -> dict:
-    """The exo_sim status of a DiagnosticArray as {key: str}."""
+def diagnostics_values(msg, hardware_id: str = "exo_sim", name_prefix: str = "") -> dict:
+    """The status of a DiagnosticArray with this hardware_id (and name prefix) as {key: str}."""
     for status in msg.status:
-        if status.hardware_id == "exo_sim":
+        if status.hardware_id == hardware_id and status.name.startswith(name_prefix):
             return {kv.key: kv.value for kv in status.values}
     return {}

@@ -41,7 +41,8 @@ def sim_command(mode: str, period_s: float) -> list:
 
 
 def controller_command() -> list:
-    return [CONTROLLER, "--ros-args", "-p", "use_sim_time:=true"]
+    # As exo run starts it: on the /joint_states stamps, without /clock.
+    return [CONTROLLER, "--ros-args", "-p", "use_sim_time:=false"]
 
 
 def collect_diagnostics(duration_s: float, startup_timeout_s: float = 60.0, on_node=None):
@@ -122,13 +123,36 @@ def run_lockstep(duration_s: float, recorder: bool, period_s: float = 0.002, pro
     procs = [spawn(sim, logs / "sim.log"), spawn(ctrl, logs / "ctrl.log")]
     if recorder:
         procs.append(spawn([RECORDER, "--ros-args", "-p", f"output_dir:={logs / 'bag'}"], logs / "recorder.log"))
+    controller_diags = []
+
+    def watch_controller(node):
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        def keep(msg):
+            values = diagnostics_values(msg, "exoskeleton", "exo_control")
+            if values:
+                controller_diags.append(values)
+
+        node.create_subscription(DiagnosticArray, "/diagnostics", keep, 10)
+
     try:
-        diags = collect_diagnostics(duration_s)
+        diags = collect_diagnostics(duration_s, on_node=watch_controller)
     finally:
         stop(procs)
     if len(diags) < 2:
         raise RuntimeError(f"fewer than 2 diagnostics with steps > 0 (logs in {logs})")
     result = {"recorder": recorder, "logs": str(logs), **rate_from(diags)}
+    # Where a cycle goes: work inside the two nodes (their own means since start-up) and the
+    # rest (two DDS hops, the executors' waits and wake-ups).
+    sim_work = float(diags[-1][1].get("step_work_mean_us", "nan"))
+    ctrl_work = float(controller_diags[-1].get("cycle_mean_us", "nan")) if controller_diags else float("nan")
+    cycle_us = 1e6 / result["cycles_per_s"] if result["cycles_per_s"] else float("nan")
+    result["cycle_us"] = {
+        "total": round(cycle_us, 1),
+        "sim_step_work": sim_work,
+        "controller_cycle_work": ctrl_work,
+        "rest": round(cycle_us - sim_work - ctrl_work, 1),
+    }
     if profile:
         for name in ("sim", "ctrl"):
             if (logs / f"{name}.prof").exists():

@@ -147,7 +147,9 @@ def system_nodes(options: SystemOptions) -> list:
             "joint_controller",
             "joint_controller",
             {
-                **common,
+                # Its time line is the /joint_states stamp; without /clock it wakes once per
+                # cycle instead of twice (exo_control.controller_node, docs/benchmarks.md).
+                "use_sim_time": False,
                 "controller": options.controller,
                 "gravity": options.gravity,
                 "control_period_s": options.control_period_s,

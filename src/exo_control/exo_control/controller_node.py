@@ -18,6 +18,13 @@ offline runner uses too). The watchdog runs on
 the steady (wall) clock: sim time stops when the simulator stops, so it cannot tell that
 states stopped arriving.
 
+Time: the controller's time line is the stamp of /joint_states (sim time in simulation,
+wall time on hardware). It needs no /clock: what it stamps outside a cycle (a watchdog
+output, /diagnostics) is the last state's stamp plus the steady time since it arrived. So
+the system starts it with use_sim_time false even in simulation, which saves one executor
+wake-up per control cycle (/clock ticks once per step): +23 % lockstep cycles per second,
+measured (docs/benchmarks.md). use_sim_time true still works and changes nothing else.
+
 The parameters `controller` and `gravity` always show the active mode: a switch through
 /exo/controller/set_mode updates them too.
 """
@@ -29,6 +36,7 @@ from dataclasses import replace
 
 import numpy as np
 import rclpy
+from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
 from rclpy.clock import Clock, ClockType
@@ -56,6 +64,12 @@ GAIN_PARAMETERS = {"k1": "k1", "k2": "k2", "rho": "rho", "lambda": "lam"}
 
 def stamp_seconds(stamp) -> float:
     return stamp.sec + stamp.nanosec * 1e-9
+
+
+def seconds_to_stamp(seconds: float) -> Time:
+    """A builtin_interfaces/Time for a non-negative time in s (nanosecond resolution)."""
+    sec, nanosec = divmod(int(round(max(seconds, 0.0) * 1e9)), 1_000_000_000)
+    return Time(sec=sec, nanosec=nanosec)
 
 
 class JointControllerNode(Node):
@@ -202,15 +216,21 @@ class JointControllerNode(Node):
         state.safety_reason = out.safety_reason
         self._state_pub.publish(state)
 
-    def _check_watchdog(self):
+    def _state_time_now(self) -> float | None:
+        """Now on the joint states' time line (s): the last stamp plus the steady time since
+        it arrived; None before the first state."""
         if self._last_arrival is None:
+            return None
+        return self._last_stamp + (time.monotonic() - self._last_arrival)
+
+    def _check_watchdog(self):
+        now = self._state_time_now()
+        if now is None:
             return
-        # Age of the last state on the steady clock, expressed on the stamp's time line.
-        now = self._last_stamp + (time.monotonic() - self._last_arrival)
         out = self._controller.check_watchdog(now)
         if out is not None:
             self.get_logger().warning(f"{out.safety_reason}; output {out.safety_state}", throttle_duration_sec=1.0)
-            self._publish(self.get_clock().now().to_msg(), out)
+            self._publish(seconds_to_stamp(now), out)
 
     # --- references -----------------------------------------------------------------------
     def _on_trajectory(self, msg: JointTrajectory):
@@ -328,7 +348,8 @@ class JointControllerNode(Node):
         values.update({k: str(v) for k, v in status.counters.items()})
         diag.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         array = DiagnosticArray(status=[diag])
-        array.header.stamp = self.get_clock().now().to_msg()
+        now = self._state_time_now()
+        array.header.stamp = self.get_clock().now().to_msg() if now is None else seconds_to_stamp(now)
         self._diag_pub.publish(array)
 
 

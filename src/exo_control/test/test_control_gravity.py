@@ -56,6 +56,18 @@ def test_torque_is_the_gradient_of_the_potential_energy(mode, segment_set):
         np.testing.assert_allclose(t, numerical_gradient(q, MODEL, segment_set), atol=1e-7)
 
 
+def test_closed_form_holds_for_another_fixed_rotation_and_a_tilted_gravity():
+    # The closed form keeps theta2 and every gravity component: a wheelchair on a slope
+    # tilts g in frame 0; a different passive shoulder rotation changes c2, s2.
+    import dataclasses
+
+    tilted = dataclasses.replace(MODEL, shoulder_rotation_rad=0.7, gravity_m_s2=np.array([1.2, -9.6, 1.5]))
+    poses = random_poses(25, seed=3)
+    tau = gravity_torque(poses, tilted, "full")
+    for q, t in zip(poses, tau, strict=True):
+        np.testing.assert_allclose(t, numerical_gradient(q, tilted, "all"), atol=1e-7)
+
+
 def test_arm_hanging_needs_no_torque():
     for mode in GRAVITY_MODES:
         np.testing.assert_allclose(gravity_torque([0.0, -np.pi / 2, 0.0], MODEL, mode), 0.0, atol=1e-12)

@@ -190,6 +190,7 @@ class SimNode(Node):
             "stale_commands": 0,
             "overruns": 0,
         }
+        self._step_work_s = 0.0  # wall time spent in _step, summed, s (diagnostics)
         self._reject_logged = {}  # kind of rejection -> steady time of its last log line
         self._running = False
         self._first_state_due = None  # lockstep start: steady time after which to start anyway
@@ -286,6 +287,7 @@ class SimNode(Node):
         return self._last_valid_command
 
     def _step(self, effort) -> None:
+        started = time.perf_counter()
         self._apply_glove_commands()
         try:
             self._measurement = self._sim.step(effort)
@@ -294,6 +296,7 @@ class SimNode(Node):
             raise
         self._counts["steps"] += 1
         self._publish_state(self._measurement)
+        self._step_work_s += time.perf_counter() - started
 
     def _on_command(self, msg: JointCommand):
         effort = self._parse_command(msg)
@@ -461,6 +464,9 @@ class SimNode(Node):
             "wall_time_s": f"{wall:.3f}",
             "real_time_factor": f"{self._sim.time_s / wall:.3f}" if wall > 0 else "0",
             "payload_kg": f"{float(self._sim.payload_kg[0]):.3f}",
+            # Work per step inside this node (glove, integration, /joint_states and /clock
+            # publication), us: the rest of a lockstep cycle is DDS and the executors.
+            "step_work_mean_us": f"{1e6 * self._step_work_s / max(self._counts['steps'], 1):.1f}",
             **{k: str(v) for k, v in self._counts.items()},
         }
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
