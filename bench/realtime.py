@@ -2,11 +2,13 @@
 
 For each control period (0.002 s, 0.001 s): sim_node (mode realtime) + joint_controller as
 separate processes for --duration s of wall time. late share = delta late_commands / delta
-steps between the first and last /diagnostics of exo_sim. Jitter: a subscriber in this
-process measures the receive-time intervals between consecutive /joint_states (p50, p99,
-max), and the count of sim steps per received state (states the subscriber missed).
+steps between the first and last /diagnostics of exo_sim. Jitter: exo_sim's own step
+interval (steady time between published states) and response time (a state published -> the
+command answering it in), p50 / p99 / max over its last 10,000 steps (its diagnostics).
+With --subscriber, a subscriber in this process also measures the receive-time intervals of
+/joint_states as another process sees them (a third busy process on the 2 cores).
 Targets: 1 kHz <= 1 % late, 500 Hz <= 0.1 % late.
-Usage: python bench/realtime.py [--duration 60] [--periods 0.002 0.001]
+Usage: python bench/realtime.py [--duration 60] [--periods 0.002 0.001] [--subscriber]
 """
 
 from __future__ import annotations
@@ -26,7 +28,11 @@ from lockstep import collect_diagnostics, controller_command, sim_command  # noq
 TARGET_LATE_SHARE = {0.002: 0.001, 0.001: 0.01}
 
 
-def run_realtime(period_s: float, duration_s: float) -> dict:
+def _sim_percentiles(values: dict, key: str) -> dict:
+    return {q: float(values[f"{key}_{q}_us"]) for q in ("p50", "p99", "max") if f"{key}_{q}_us" in values}
+
+
+def run_realtime(period_s: float, duration_s: float, subscriber: bool = False) -> dict:
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
 
@@ -39,7 +45,7 @@ def run_realtime(period_s: float, duration_s: float) -> dict:
 
     procs = [spawn(sim_command("realtime", period_s), logs / "sim.log"), spawn(controller_command(), logs / "ctrl.log")]
     try:
-        diags = collect_diagnostics(duration_s, on_node=subscribe)
+        diags = collect_diagnostics(duration_s, on_node=subscribe if subscriber else None)
     finally:
         stop(procs)
     if len(diags) < 2:
@@ -62,8 +68,9 @@ def run_realtime(period_s: float, duration_s: float) -> dict:
         "late_share": round(share, 5) if share is not None else None,
         "overruns": overruns,
         "real_time_factor": float(last["real_time_factor"]),
-        "states_received": len(window),
-        "receive_interval": percentiles_us(intervals),
+        "step_interval_us": _sim_percentiles(last, "step_interval"),
+        "response_us": _sim_percentiles(last, "response"),
+        **({"states_received": len(window), "receive_interval": percentiles_us(intervals)} if subscriber else {}),
         "target_late_share": target,
         "target_met": share is not None and target is not None and share <= target,
     }
@@ -73,10 +80,10 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--duration", type=float, default=60.0, help="s of wall time per rate")
     p.add_argument("--periods", type=float, nargs="+", default=[0.002, 0.001], help="control periods, s")
+    p.add_argument("--subscriber", action="store_true", help="also time /joint_states in this process")
     args = p.parse_args(argv)
-    write_result(
-        "realtime", {"duration_s": args.duration, "runs": [run_realtime(T, args.duration) for T in args.periods]}
-    )
+    runs = [run_realtime(T, args.duration, args.subscriber) for T in args.periods]
+    write_result("realtime", {"duration_s": args.duration, "runs": runs})
     return 0
 
 

@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from dataclasses import replace
 
 import numpy as np
@@ -81,6 +82,8 @@ GLOVE_STATE_PERIOD_S = 0.1
 MAX_CATCH_UP_STEPS = 50
 #: Least wall time between two log lines of the same kind of rejected command, s.
 REJECT_LOG_PERIOD_S = 1.0
+#: Response times kept for the diagnostics' percentiles (10 s at 1 kHz).
+RESPONSE_WINDOW = 10_000
 
 
 def stamp_ns(stamp) -> int:
@@ -191,6 +194,11 @@ class SimNode(Node):
             "overruns": 0,
         }
         self._step_work_s = 0.0  # wall time spent in _step, summed, s (diagnostics)
+        # Steady time from publishing a state to the arrival of the command answering it, s,
+        # the last RESPONSE_WINDOW of them (diagnostics: the controller's response time).
+        self._response_s = deque(maxlen=RESPONSE_WINDOW)
+        self._interval_s = deque(maxlen=RESPONSE_WINDOW)  # steady time between published states, s
+        self._publish_times = deque(maxlen=64)  # (stamp ns, steady time) of the newest states
         self._reject_logged = {}  # kind of rejection -> steady time of its last log line
         self._running = False
         self._first_state_due = None  # lockstep start: steady time after which to start anyway
@@ -274,7 +282,11 @@ class SimNode(Node):
         self._state_pub.publish(msg)
         self._awaiting_ns = ns
         self._answered = False
-        self._published_at = time.monotonic()
+        now = time.monotonic()
+        if self._published_at:
+            self._interval_s.append(now - self._published_at)
+        self._published_at = now
+        self._publish_times.append((ns, now))
         self._publish_glove_state(force=False)
 
     def _sim_ns(self) -> int:
@@ -314,10 +326,18 @@ class SimNode(Node):
             return
         self._last_valid_command = effort
         self._last_valid_ns = ns
+        self._note_response(ns)
         if ns == self._awaiting_ns:
             self._answered = True
         if self._mode == "lockstep":
             self._step(effort)
+
+    def _note_response(self, ns: int) -> None:
+        """Record the response time of a fresh command answering the state stamped ns, late or not."""
+        for stamp, published in reversed(self._publish_times):
+            if stamp == ns:
+                self._response_s.append(time.monotonic() - published)
+                return
 
     def _parse_command(self, msg: JointCommand):
         """The effort (N m, ACTUATED_JOINTS order) of a valid command; None (counted, logged) otherwise.
@@ -452,6 +472,18 @@ class SimNode(Node):
         return response
 
     # --- diagnostics ------------------------------------------------------------------------
+    def _response_percentiles(self) -> dict:
+        """p50 / p99 / max over the last RESPONSE_WINDOW steps, us: response (a state published
+        -> the command answering it in) and step interval (between published states)."""
+        out = {}
+        for key, samples in (("response", self._response_s), ("step_interval", self._interval_s)):
+            if samples:
+                p50, p99, top = np.percentile(np.fromiter(samples, float), [50.0, 99.0, 100.0]) * 1e6
+                out.update(
+                    {f"{key}_p50_us": f"{p50:.0f}", f"{key}_p99_us": f"{p99:.0f}", f"{key}_max_us": f"{top:.0f}"}
+                )
+        return out
+
     def _publish_diagnostics(self):
         wall = time.monotonic() - self._wall_start if self._wall_start else 0.0
         status = DiagnosticStatus(name="exo_sim: simulated exoskeleton", hardware_id="exo_sim")
@@ -467,6 +499,7 @@ class SimNode(Node):
             # Work per step inside this node (glove, integration, /joint_states and /clock
             # publication), us: the rest of a lockstep cycle is DDS and the executors.
             "step_work_mean_us": f"{1e6 * self._step_work_s / max(self._counts['steps'], 1):.1f}",
+            **self._response_percentiles(),
             **{k: str(v) for k, v in self._counts.items()},
         }
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
