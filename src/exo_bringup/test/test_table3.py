@@ -59,6 +59,17 @@ def test_table3_refuses_bad_settings_before_running():
         table3.run_table3(trials=1, time_scale=float("nan"))
 
 
+def test_jobs_split_the_trials_over_processes_with_the_same_numbers():
+    one = table3.run_table3(trials=2, time_scale=SCALE, jobs=1)
+    three = table3.run_table3(trials=2, time_scale=SCALE, jobs=3)  # chunks of 3, 2 and 3 trials
+    assert three.settings["batch"]["jobs"] == 3 and one.settings["batch"]["jobs"] == 1
+    for method in table3.METHOD_NAMES:
+        assert np.array_equal(one.rmse[method], three.rmse[method]), method
+        assert one.safety[method] == three.safety[method]
+    with pytest.raises(table3.Table3Error, match="jobs"):
+        table3.run_table3(trials=1, jobs=0)
+
+
 def test_batched_methods_equal_separate_runs_bit_for_bit():
     """One batch with per-trial rho and gravity = four separate runs, every recorded field."""
     gains = load_gains()

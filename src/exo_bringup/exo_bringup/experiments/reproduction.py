@@ -434,7 +434,7 @@ def build_report(
         lines += [
             f"Fig. 8: {meta.get('fig8', 'fig8_rmse.png')} (regenerated with the table). Wall time of the "
             f"{table3_doc['settings']['batch']['trials']}-trial experiment: {t['wall_time_s']:.1f} s "
-            f"(CPU {t['cpu_time_s']:.1f} s, one batched run); target "
+            f"(CPU {t['cpu_time_s']:.1f} s, {table3_doc['settings']['batch'].get('jobs', 1)} process(es)); target "
             f"{t['target_wall_time_s']:g} s {'met' if t['target_met'] else 'missed'}"
             + ("" if t["target_met"] else " (see 'Speed' below)")
             + ".",
@@ -692,11 +692,13 @@ def speed_notes(t3) -> list:
     lines = [
         "## Speed",
         "",
-        f"One batched run of {t3['settings']['batch']['trials']} trials, {steps} control steps: CPU "
+        f"{t3['settings']['batch']['trials']} trials in {t3['settings']['batch'].get('jobs', 1)} batched process(es), "
+        f"{steps} control steps: CPU "
         f"{t['cpu_time_s']:.1f} s ({per_step:.0f} us per step for all trials together), wall {t['wall_time_s']:.1f} s "
         "on the shared 2-core machine. The per-step cost is Python overhead of the controller (reference, law, "
-        "gravity compensation through exo_planning.kinematics.link_transforms, safety) and of the simulator, nearly "
-        "independent of the batch size; profile in docs/calibration.md.",
+        "closed-form gravity compensation, safety) and of the simulator, nearly independent of the batch size; "
+        "`exo experiment table3 --jobs N` splits the trials over N processes with the same numbers; measurements "
+        "in docs/benchmarks.md.",
         "",
     ]
     return lines

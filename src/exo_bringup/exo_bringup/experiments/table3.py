@@ -31,8 +31,11 @@ Design choices (also in docs/calibration.md and REPRODUCTION.md):
   PD, which is exactly PD bit for bit) and per-trial gravity modes. The numbers of each
   trial equal a separate `run_task_offline(controller, gravity, seeds=[seed])` bit for bit
   (test_table3.py). The cost per control step is Python overhead, nearly independent of
-  the batch size, so one batch is the fastest way (splitting it over processes does not
-  shorten any process's run).
+  the batch size, so one batch per core is the fastest way: `jobs` splits the trials into
+  that many contiguous chunks, one process each (the CLI's default: one per CPU core), with
+  the same numbers bit for bit (each trial equals its run alone; test_table3.py compares 1
+  and 3 jobs). On the 2-core machines here the two processes slow each other down, so the
+  gain is smaller than 2x (docs/benchmarks.md has the measured wall times).
 * Safety: a trial whose supervisor left "ok" (a velocity trip, say; the state latches) is
   counted in "faulted_trials" and kept in the statistics (the hardware would have stopped
   the same way); the report names them.
@@ -48,6 +51,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import subprocess
 import sys
 import time
@@ -192,6 +196,38 @@ def _run_chunk(args):
     return result.rmse(), np.array(result.safety_states)
 
 
+def _cpu_time_s() -> float:
+    """CPU time of this process and of its finished children (the jobs' processes), s."""
+    import resource
+
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
+def _run_chunks(kind, gravity, rho, seeds, kwargs, progress, jobs: int):
+    """The batch split into `jobs` contiguous chunks, each run in its own process (spawned:
+    nothing of this process's state, ROS included, is inherited); results in trial order."""
+    if jobs == 1:
+        return _run_chunk((kind, gravity, rho, seeds, kwargs, progress))
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    bounds = np.linspace(0, len(seeds), jobs + 1).round().astype(int)
+    chunks = [
+        (kind, gravity[a:b], rho[a:b], seeds[a:b], kwargs, None) for a, b in zip(bounds[:-1], bounds[1:], strict=True)
+    ]
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = [pool.submit(_run_chunk, chunk) for chunk in chunks]
+        done = 0
+        results = []
+        for future in futures:
+            results.append(future.result())
+            done += 1
+            if progress is not None:
+                progress(done / jobs)
+    return np.concatenate([r for r, _ in results]), np.concatenate([s for _, s in results])
+
+
 def run_table3(
     trials: int = 12,
     seed_base: int = 0,
@@ -202,17 +238,21 @@ def run_table3(
     model=None,
     gains=None,
     control_period_s: float = 0.002,
+    jobs: int = 1,
 ) -> Table3Result:
-    """Run the methods x trials of Table III in one batched offline run.
+    """Run the methods x trials of Table III as batched offline runs, `jobs` processes.
 
     progress: optional callable(fraction in [0, 1]). uncertainty / model / gains: override
-    sim.yaml / robot.yaml / gains.yaml (the calibration search uses this).
+    sim.yaml / robot.yaml / gains.yaml (the calibration search uses this). jobs: how many
+    processes share the trials (1 = this process, one batch).
     """
     from exo_control.gains import load_gains
     from exo_planning.robot_model import load_robot_model
 
     if not (isinstance(trials, int) and trials >= 1):
         raise Table3Error(f"trials must be a positive integer, got {trials!r}")
+    if not (isinstance(jobs, int) and jobs >= 1):
+        raise Table3Error(f"jobs must be a positive integer, got {jobs!r}")
     if not (math.isfinite(time_scale) and time_scale > 0.0):
         raise Table3Error(f"time_scale must be positive, got {time_scale!r}")
     unknown = [m for m in methods if m not in METHODS]
@@ -229,11 +269,11 @@ def run_table3(
         "model": model,
         "gains": gains,
     }
-    wall0, cpu0 = time.perf_counter(), time.process_time()
+    wall0, cpu0 = time.perf_counter(), _cpu_time_s()
     batch = len(all_seeds)
-    rmse, states = _run_chunk((kind, gravity, rho, all_seeds, kwargs, progress))
+    rmse, states = _run_chunks(kind, gravity, rho, all_seeds, kwargs, progress, min(jobs, batch))
     wall = time.perf_counter() - wall0
-    cpu = time.process_time() - cpu0
+    cpu = _cpu_time_s() - cpu0
     per_method = {m: rmse[i * trials : (i + 1) * trials] for i, m in enumerate(methods)}
     safety = {m: [str(x) for x in states[i * trials : (i + 1) * trials]] for i, m in enumerate(methods)}
     settings = {
@@ -243,7 +283,7 @@ def run_table3(
         "seed_base": int(seed_base),
         "time_scale": time_scale,
         "control_period_s": control_period_s,
-        "batch": {"trials": batch, "controller": kind},
+        "batch": {"trials": batch, "controller": kind, "jobs": min(jobs, batch)},
         "methods": {m: dict(METHODS[m]) for m in methods},
         "gains": gains.as_dict(),
         "command_gain_nm_per_unit": dict(zip(ACTUATED_JOINTS, map(float, model.command_gain_nm_per_unit), strict=True)),
@@ -403,6 +443,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", nargs="+", default=list(METHOD_NAMES), choices=METHOD_NAMES)
     p.add_argument("--ros", action="store_true", help="also run the trials through `exo run` (slow spot check)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--jobs", type=int, default=0, help="processes sharing the trials (0 = one per CPU core); same numbers"
+    )
     return p
 
 
@@ -413,7 +456,8 @@ def main(argv=None) -> int:
     n = args.trials * len(args.methods)
     bar = None if args.quiet else ProgressBar(f"table3: {len(args.methods)} methods x {args.trials} trials")
     try:
-        result = run_table3(args.trials, args.seed_base, args.time_scale, tuple(args.methods), progress=bar)
+        jobs = args.jobs if args.jobs > 0 else (os.cpu_count() or 1)
+        result = run_table3(args.trials, args.seed_base, args.time_scale, tuple(args.methods), progress=bar, jobs=jobs)
     except Table3Error as exc:
         print(f"exo experiment table3: {exc}", file=sys.stderr)
         return 2
