@@ -3,7 +3,8 @@
 Steps/s: run_task_offline("drinking", seeds=range(B), time_scale=--time-scale) with only the
 error recorded; control steps/s = loop iterations / wall, trial steps/s = that times B.
 Table III: `python -m exo_bringup.experiments.table3 --trials 12` (4 methods x 12 trials,
-full length) timed as a child process; --quick runs it at --quick-time-scale instead.
+full length) timed as a child process, with --jobs 1 and with one job per core; --quick
+runs it at --quick-time-scale instead.
 Usage: python bench/offline.py [--time-scale 0.1] [--quick] [--no-table3]
 """
 
@@ -39,16 +40,16 @@ def steps_per_s(batch: int, time_scale: float, control_period_s: float = 0.002) 
     }
 
 
-def table3_wall(time_scale: float, trials: int = 12) -> dict:
+def table3_wall(time_scale: float, trials: int = 12, jobs: int = 1) -> dict:
     out = tempfile.mkdtemp(prefix="bench-table3-")
     cmd = [sys.executable, "-m", "exo_bringup.experiments.table3", "--trials", str(trials), "--out", out, "--quiet"]
-    cmd += ["--time-scale", repr(time_scale)]
+    cmd += ["--time-scale", repr(time_scale), "--jobs", str(jobs)]
     start = time.perf_counter()
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     wall = time.perf_counter() - start
     if proc.returncode != 0:
         raise RuntimeError(f"table3 failed ({proc.returncode}): {proc.stderr[-2000:]}")
-    return {"trials": trials, "time_scale": time_scale, "out": out, "wall_s": round(wall, 1)}
+    return {"trials": trials, "time_scale": time_scale, "jobs": jobs, "out": out, "wall_s": round(wall, 1)}
 
 
 def main(argv=None) -> int:
@@ -61,7 +62,10 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     result = {"steps": [steps_per_s(b, args.time_scale) for b in args.batches]}
     if not args.no_table3:
-        result["table3"] = table3_wall(args.quick_time_scale if args.quick else 1.0)
+        scale = args.quick_time_scale if args.quick else 1.0
+        # One process, then one per core (the CLI's default): the same numbers either way.
+        result["table3"] = table3_wall(scale, jobs=1)
+        result["table3_all_cores"] = table3_wall(scale, jobs=os.cpu_count() or 1)
     write_result("offline", result)
     return 0
 
