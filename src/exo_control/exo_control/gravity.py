@@ -87,9 +87,10 @@ class GravityCompensator:
         tau_3 = a1 g_r0 - a0 g_r1                           (z_2; r0 . (g x r2) = g . r1)
         tau_4 = B (s34 g_r0 - c34 g_r1)                     (z_3 = z_2, forearm only)
 
-    This is about ten times faster than chaining the four DH transforms (bench/ and
-    docs/benchmarks.md) and agrees with the gradient of the potential energy computed from
-    forward_kinematics (src/exo_control/test/test_control_gravity.py).
+    This is 5-8 times faster than chaining the four DH transforms (measured 4.8 against
+    38 us per call at B = 1, 20 against 99 us at B = 48; docs/benchmarks.md) and agrees with
+    the gradient of the potential energy built from link_transforms
+    (src/exo_control/test/test_control_gravity.py).
     """
 
     def __init__(self, model):
