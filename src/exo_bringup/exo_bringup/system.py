@@ -136,7 +136,19 @@ def system_nodes(options: SystemOptions) -> list:
                     "exo_hw_bridge",
                     "emulated_device",
                     "emulated_device",
-                    arguments=("--link", port, "--seed", str(options.seed)),
+                    # The device runs the same task scene, trial and control period as the
+                    # simulator would (the firmware's period is 2 ms; others are for tests).
+                    arguments=(
+                        "--link",
+                        port,
+                        "--seed",
+                        str(options.seed),
+                        "--task",
+                        options.task,
+                        "--control-period",
+                        repr(float(options.control_period_s)),
+                        *(("--user", options.user) if options.user else ()),
+                    ),
                     is_node=False,
                 )
             )

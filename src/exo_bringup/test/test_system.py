@@ -1,0 +1,67 @@
+"""Tests of exo_bringup.system: which processes `exo run` starts, with which parameters."""
+
+import pytest
+
+from exo_bringup.system import DEFAULT_TOPICS, OptionsError, SystemOptions, ros_args, system_nodes
+
+
+def by_name(specs) -> dict:
+    return {s.name: s for s in specs}
+
+
+def test_simulation_runs_everyone_on_sim_time_but_the_clock_and_the_controller():
+    specs = by_name(system_nodes(SystemOptions(bag_dir="/tmp/x/bag", control_period_s=0.004)))
+    assert list(specs) == ["recorder", "exo_sim", "joint_controller", "task_sequencer"]
+    assert specs["recorder"].parameters["use_sim_time"] is True
+    assert specs["task_sequencer"].parameters["use_sim_time"] is True
+    # The simulator is the clock; the controller runs on the /joint_states stamps.
+    assert specs["exo_sim"].parameters["use_sim_time"] is False
+    assert specs["joint_controller"].parameters["use_sim_time"] is False
+    assert specs["exo_sim"].parameters["control_period_s"] == 0.004
+    assert specs["joint_controller"].parameters["control_period_s"] == 0.004
+    assert specs["recorder"].parameters["topics"] == list(DEFAULT_TOPICS)
+
+
+def test_emulated_device_gets_the_task_period_seed_and_link_the_bridge_opens():
+    options = SystemOptions(
+        hardware="emulated", mode="realtime", task="eating", seed=7, user="small", bag_dir="/tmp/run/bag"
+    )
+    specs = by_name(system_nodes(options))
+    device, bridge = specs["emulated_device"], specs["serial_bridge"]
+    assert not device.is_node
+    args = list(device.arguments)
+    value = {flag: args[args.index(flag) + 1] for flag in ("--link", "--seed", "--task", "--control-period", "--user")}
+    assert value == {
+        "--link": "/tmp/run/emulated_device.pty",
+        "--seed": "7",
+        "--task": "eating",
+        "--control-period": "0.002",
+        "--user": "small",
+    }
+    assert bridge.parameters["port"] == value["--link"]
+    assert ros_args(device) == args  # not a node: no --ros-args
+    assert all(s.parameters.get("use_sim_time", False) is False for s in specs.values())
+
+
+def test_ros_args_quote_strings_and_spell_booleans_and_lists():
+    spec = by_name(system_nodes(SystemOptions(gravity="none", bag_dir="/tmp/b")))["joint_controller"]
+    args = ros_args(spec)
+    assert args[:3] == ["--ros-args", "-r", "__node:=joint_controller"]
+    assert "gravity:='none'" in args and "use_sim_time:=false" in args
+    recorder = ros_args(by_name(system_nodes(SystemOptions(bag_dir="/tmp/b")))["recorder"])
+    topics = [a for a in recorder if a.startswith("topics:=")]
+    assert topics == ["topics:=[" + ",".join(f"'{t}'" for t in DEFAULT_TOPICS) + "]"]
+
+
+@pytest.mark.parametrize(
+    "options, message",
+    [
+        (SystemOptions(controller="lqr"), "--controller 'lqr'"),
+        (SystemOptions(hardware="serial"), "needs --port"),
+        (SystemOptions(hardware="emulated", mode="lockstep"), "lockstep needs --hardware sim"),
+        (SystemOptions(control_period_s=0.0), "control period must be positive"),
+    ],
+)
+def test_bad_options_are_refused_with_the_reason(options, message):
+    with pytest.raises(OptionsError, match=message):
+        system_nodes(options)
