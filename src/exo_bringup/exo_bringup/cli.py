@@ -316,8 +316,28 @@ def _delegate(module: str, argv) -> int:
     return int(importlib.import_module(module).main(list(argv)) or 0)
 
 
+#: Fast DDS maps a domain to UDP ports 7400 + 250 d + ...; above 232 they pass 65535 and
+#: every participant fails to start with a raw RTPS error. 0..101 and 215..232 are the
+#: ranges ROS 2 documents as safe on Linux; the whole 0..232 works on these machines.
+MAX_ROS_DOMAIN_ID = 232
+
+
+def check_ros_domain_id(environ=os.environ) -> str:
+    """'' if ROS_DOMAIN_ID is unset or usable, else why it is not (for a clear refusal)."""
+    value = environ.get("ROS_DOMAIN_ID", "").strip()
+    if not value:
+        return ""
+    if not value.isdigit() or int(value) > MAX_ROS_DOMAIN_ID:
+        return f"ROS_DOMAIN_ID={value!r} is not a domain id: use an integer 0..{MAX_ROS_DOMAIN_ID} (or unset it)"
+    return ""
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    problem = check_ros_domain_id() if args.command in ("run", "replay") else ""  # the commands that use DDS
+    if problem:
+        print(f"exo: {problem}", file=sys.stderr)
+        return 2
     return int(args.func(args) or 0)
 
 
