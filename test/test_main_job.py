@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 from collections import Counter
 from pathlib import Path
@@ -107,7 +108,7 @@ def test_bag_opens_in_rosbags_with_the_metadata_counts(main_job):
 
 
 def test_every_message_decodes_and_rmse_matches_an_independent_computation(main_job):
-    out, _ = main_job
+    out, stdout = main_job
     report = json.loads((out / "report.json").read_text())
     per_topic = Counter()
     stamps, errors, commands = [], [], {}
@@ -125,7 +126,13 @@ def test_every_message_decodes_and_rmse_matches_an_independent_computation(main_
     e = np.array(errors)
     window = report["window"]
     inside = (t >= window["t_start_s"]) & (t <= window["t_end_s"])
-    assert inside.sum() > 0.9 * TIME_SCALE * 68.0 / 0.002
+    # The bag ends with the task's terminal status, so the window is the whole task, and
+    # the sequencer (the action result) counted every ControllerState of it, as the bag has.
+    assert report["task_state"] == "succeeded"
+    assert (window["t_start_s"], window["t_end_s"]) == pytest.approx((0.0, TIME_SCALE * 68.0), abs=1e-9)
+    assert inside.sum() == round(TIME_SCALE * 68.0 / 0.002) + 1
+    samples = re.search(r"task succeeded: .*; (\d+) samples", stdout)
+    assert samples is not None and int(samples.group(1)) == inside.sum(), stdout[-2000:]
     rmse = np.sqrt(np.mean(e[inside] ** 2, axis=0))
     for joint, value in zip(JOINTS, rmse, strict=True):
         assert report["rmse_rad"][joint] == pytest.approx(value, rel=1e-9, abs=1e-12), joint

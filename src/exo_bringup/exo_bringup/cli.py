@@ -227,6 +227,15 @@ def run_task(args) -> int:
                 last_phase = status_box["s"].phase
                 last_print = time.monotonic()
         result = result_future.result().result
+        # The bag must end with the task's terminal TaskStatus (the analysis takes the task
+        # window from it): wait until this node has seen it (statuses come at 10 Hz), then a
+        # moment more for the recorder, which receives the same message, before stopping.
+        seen_end = time.monotonic() + END_STATUS_TIMEOUT_S
+        while time.monotonic() < seen_end:
+            if "s" in status_box and status_box["s"].state in ("succeeded", "canceled", "aborted"):
+                seen_end = min(seen_end, time.monotonic() + RECORDER_GRACE_S)
+            supervisor.check()
+            rclpy.spin_once(node, timeout_sec=0.02)
         print()
         verdict = "succeeded" if result.success else "failed"
         print(f"  task {verdict}: {result.message}")
@@ -315,6 +324,11 @@ def _delegate(module: str, argv) -> int:
 
     return int(importlib.import_module(module).main(list(argv)) or 0)
 
+
+#: After the action result: how long exo run waits for the terminal TaskStatus (s), and
+#: how long after it for the recorder to write it too (s).
+END_STATUS_TIMEOUT_S = 2.0
+RECORDER_GRACE_S = 0.3
 
 #: Fast DDS maps a domain to UDP ports 7400 + 250 d + ...; above 232 they pass 65535 and
 #: every participant fails to start with a raw RTPS error. 0..101 and 215..232 are the

@@ -49,6 +49,8 @@ from exo_planning.trajectory import JointTrajectorySpline
 #: Approach segments may use at most this fraction of robot.yaml's velocity limits (the
 #: limits are the supervisor's trip level; half leaves room for the tracking error).
 APPROACH_SPEED_FRACTION = 0.5
+#: History depth of the ControllerState subscription (messages): room for 2 s at 500 Hz.
+CONTROLLER_STATE_DEPTH = 1000
 #: Safety states of ControllerState that abort a running task (latched in the controller).
 ABORTING_SAFETY_STATES = ("estop", "fault")
 
@@ -150,7 +152,12 @@ class TaskSequencer(Node):
         self._traj_pub = self.create_publisher(JointTrajectory, "/exo/trajectory", 10, **quiet_pub)
         self._glove_pub = self.create_publisher(GloveCommand, "/exo/glove/command", 10, **quiet_pub)
         self._status_pub = self.create_publisher(TaskStatus, "/exo/task/status", 10, **quiet_pub)
-        self.create_subscription(ControllerState, "/exo/controller_state", self._on_controller_state, 10, **quiet_sub)
+        # Every ControllerState is one sample of the task's RMSE: a history of 1000 (2 s at
+        # 500 Hz) rides out scheduling stalls of a loaded machine; with depth 10 the main job
+        # lost ~12 % of its samples (29,732 of 34,001) and its RMSE differed from the bag's.
+        self.create_subscription(
+            ControllerState, "/exo/controller_state", self._on_controller_state, CONTROLLER_STATE_DEPTH, **quiet_sub
+        )
         self.create_subscription(Bool, "/exo/estop", self._on_estop, 10, **quiet_sub)
         self.create_subscription(String, "/exo/task/request", self._on_request, 10, **quiet_sub)
         self.create_service(StartTask, "/exo/task/start", self._on_start_service)
