@@ -471,9 +471,10 @@ def test_bad_commands_are_rejected_and_the_last_one_stays_in_force_then_zero(ros
     # Each of the 8 bad answers and the stale one left its state unanswered: a timeout each.
     expected = {"timeouts": "9", "rejected_commands": "8", "stale_commands": "1"}
     assert {k: report[k] for k in expected} == expected, report
-    # Response times count fresh commands only: each came before its state's timeout.
+    # Response times count fresh commands only: each came before its state's timeout was
+    # noticed (the timeout check runs every 10 ms, hence the margin).
     p50, p99, top = (float(report[f"response_{q}_us"]) for q in ("p50", "p99", "max"))
-    assert 0.0 < p50 <= p99 <= top <= timeout_s * 1e6, report
+    assert 0.0 < p50 <= p99 <= top <= (timeout_s + 0.05) * 1e6, report
     assert float(report["step_work_mean_us"]) > 0.0 and float(report["step_interval_p50_us"]) > 0.0, report
     # The command in force at each step: the valid one, the last valid one while it is at most
     # stale_limit_s (5 periods) older than the state, then zero.
