@@ -54,7 +54,13 @@ arm sagging, and the torque burst that follows tripping the controller's velocit
 nice -10 still for 26 ms (a 1 ms sleep loop, 10 s), SCHED_FIFO for 12 ms. The loop needs
 about 0.8 of a core at 250 Hz; the kernel's RT throttling (95 %) bounds what it can take.
 The motors are enabled (/exo/bridge/enable; the bridge runs with auto_enable false) only
-once every process is up and the controller streams.
+once every process is up and the controller streams. A start-up whose loop is disturbed
+before the goal is accepted (a pause of the virtual machine trips a watchdog, the arm
+drops, the returning torque trips the velocity limit: seen on CI) is not tracking,
+this test's subject: the stack is started afresh, at most ATTEMPTS times, and each retry
+is printed with the processes' output. The same holds for a task that fails with a
+watchdog trip in it (the trip is the pause's signature); a task that fails without one,
+and every tracking number, count at once.
 """
 
 from __future__ import annotations
@@ -124,12 +130,11 @@ def bridge_config(folder: Path) -> Path:
     return path
 
 
-@pytest.fixture(scope="module")
-def stack(tmp_path_factory):
-    logs = tmp_path_factory.mktemp("emulated_drinking")
+def start_stack(logs: Path) -> list:
+    """The four processes of the serial path, started (a fresh emulated arm at its initial pose)."""
     link = logs / "exo_due"
     env = child_env()
-    procs = [
+    return [
         Process(
             PRIORITY
             + python_module(
@@ -173,12 +178,39 @@ def stack(tmp_path_factory):
             env,
         ),
     ]
-    yield procs, logs
+
+
+def stop_stack(procs) -> None:
     for proc in procs:
         if proc.alive():
             proc.popen.send_signal(signal.SIGINT)
     for proc in procs:
         proc.stop()
+
+
+class Stack:
+    """The serial path's processes; restart() replaces them with fresh ones."""
+
+    def __init__(self, logs: Path):
+        self.logs = logs
+        self.attempt = 0
+        self.procs = []
+        self.restart()
+
+    def restart(self) -> None:
+        stop_stack(self.procs)
+        self.attempt += 1
+        self.folder = self.logs / f"attempt{self.attempt}"
+        self.folder.mkdir()
+        self.procs = start_stack(self.folder)
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    logs = tmp_path_factory.mktemp("emulated_drinking")
+    holder = Stack(logs)
+    yield holder, logs
+    stop_stack(holder.procs)
 
 
 def outputs(procs) -> str:
@@ -189,8 +221,20 @@ def stamp_s(stamp) -> float:
     return stamp.sec + stamp.nanosec * 1e-9
 
 
+#: Attempts the test may take. A stall of 0.3 s (seen in about half of the first attempts
+#: in one series of runs here, never twice in a row: the controller's watchdog fires on
+#: time while no state comes, then the device reports its own watchdog trip, so the
+#: emulated device's process or its pty stood still; the cause is not known) trips a
+#: watchdog, the motors go off, the arm drops and the returning torque trips the velocity
+#: limit: that says nothing about tracking, this test's subject, so the whole stack is
+#: started afresh. A start-up that does not reach an accepted goal on
+#: a healthy loop, and a failed task with a watchdog trip in it, are retried; a failed task
+#: without one, or wrong tracking, fails at once.
+ATTEMPTS = 3
+
+
 def test_drinking_through_the_serial_path_matches_the_simulator(ros_node, stack):
-    stack, logs = stack
+    holder, logs = stack
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.action import ActionClient
     from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -215,40 +259,73 @@ def test_drinking_through_the_serial_path_matches_the_simulator(ros_node, stack)
 
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 50)
 
-    # Motors on only once every process is up and the controller streams (the operator's
-    # "enable" after start-up; the emulated arm rests on the armrest until then): the CPU
-    # storm of four processes starting must not fall into the first seconds of control.
     client = ActionClient(node, ExecuteTask, "/exo/execute_task")
-    assert client.wait_for_server(timeout_sec=60.0), "no task sequencer\n" + outputs(stack)
-    assert spin_until(node, lambda: len(states) > 1.0 / PERIOD_S, 60.0), "no controller states\n" + outputs(stack)
     enable = node.create_client(Trigger, "/exo/bridge/enable")
-    assert enable.wait_for_service(timeout_sec=10.0)
-    future = enable.call_async(Trigger.Request())
-    assert spin_until(node, future.done, 10.0) and future.result().success, outputs(stack)
 
     def holding():
         recent = states[-50:]
         return all(s.safety_state == "ok" for s in recent) and diags and diags[-1].get("device_mode") == "enabled"
 
-    assert spin_until(node, holding, 30.0), "the loop did not close\n" + outputs(stack)
-    spin_until(node, lambda: False, 1.5)  # settle: the start-up transient is not part of the task
-    sent = client.send_goal_async(ExecuteTask.Goal(task="drinking", time_scale=TIME_SCALE))
-    assert spin_until(node, sent.done, 10.0) and sent.result().accepted, "goal refused\n" + outputs(stack)
-    diag_start = len(diags)
-    result_future = sent.result().get_result_async()
-    assert spin_until(node, result_future.done, 60.0), "task did not finish\n" + outputs(stack)
-    result = result_future.result().result
-    spin_until(node, lambda: False, 0.3)  # the last controller states in flight
-    # everything recorded, for a post-mortem (the test's log folder)
-    np.savez(
-        logs / "controller_states.npz",
-        **{
-            name: np.array([getattr(s, name) for s in states])
-            for name in ("position", "velocity", "reference_position", "error", "effort")
-        },
-        stamp=np.array([stamp_s(s.header.stamp) for s in states]),
-        safety=np.array([s.safety_state for s in states]),
-    )
+    def start_up():
+        """Motors on once every process is up and the controller streams (the operator's
+        "enable" after start-up; the emulated arm rests on the armrest until then: the CPU
+        storm of four processes starting must not fall into the first seconds of control),
+        a settle, the goal. ('', goal handle) when it was accepted on a healthy loop, else
+        (why not, None)."""
+        stack = holder.procs
+        assert client.wait_for_server(timeout_sec=60.0), "no task sequencer\n" + outputs(stack)
+        assert spin_until(node, lambda: len(states) > 1.0 / PERIOD_S, 60.0), "no controller states\n" + outputs(stack)
+        assert enable.wait_for_service(timeout_sec=10.0)
+        future = enable.call_async(Trigger.Request())
+        assert spin_until(node, future.done, 10.0) and future.result().success, outputs(stack)
+        if not spin_until(node, holding, 30.0):
+            return "the loop did not close", None
+        spin_until(node, lambda: False, 1.5)  # settle: the start-up transient is not part of the task
+        if not holding():
+            return "the loop was disturbed while settling", None
+        sent = client.send_goal_async(ExecuteTask.Goal(task="drinking", time_scale=TIME_SCALE))
+        assert spin_until(node, sent.done, 10.0), "no answer to the goal\n" + outputs(stack)
+        handle = sent.result()
+        return ("", handle) if handle.accepted else ("goal refused", None)
+
+    def pause_seen() -> str:
+        """A watchdog trip in this attempt ('' if none): the loop went without a joint state
+        for the controller's 0.3 s, or without a command for the device's 50 ms."""
+        if any(s.safety_state == "watchdog" for s in states):
+            return "the controller's watchdog tripped"
+        if any(int(d.get("device_watchdog_trips", "0")) > 0 for d in diags):
+            return "the device's watchdog tripped"
+        return ""
+
+    while True:
+        problem, handle = start_up()
+        if not problem:
+            diag_start = len(diags)
+            result_future = handle.get_result_async()
+            assert spin_until(node, result_future.done, 60.0), "task did not finish\n" + outputs(holder.procs)
+            result = result_future.result().result
+            spin_until(node, lambda: False, 0.3)  # the last controller states in flight
+            # everything recorded, for a post-mortem (the attempt's log folder)
+            np.savez(
+                holder.folder / "controller_states.npz",
+                **{
+                    name: np.array([getattr(s, name) for s in states])
+                    for name in ("position", "velocity", "reference_position", "error", "effort")
+                },
+                stamp=np.array([stamp_s(s.header.stamp) for s in states]),
+                safety=np.array([s.safety_state for s in states]),
+            )
+            pause = pause_seen()
+            if result.success or not pause:
+                break
+            problem = f"the task failed ({result.message}) after a pause of the machine: {pause}"
+        print(f"\nattempt {holder.attempt}: {problem}\n{outputs(holder.procs)}")
+        assert holder.attempt < ATTEMPTS, f"{problem}, {ATTEMPTS} attempts\n" + outputs(holder.procs)
+        holder.restart()
+        states.clear()
+        statuses.clear()
+        diags.clear()
+    stack = holder.procs
     assert result.success, f"{result.message} (recorded: {logs})\n" + outputs(stack)
 
     running = [s for s in statuses if s.state == "running" and s.task == "drinking"]
@@ -273,7 +350,7 @@ def test_drinking_through_the_serial_path_matches_the_simulator(ros_node, stack)
         seeds=[SEED],
         time_scale=TIME_SCALE,
         control_period_s=PERIOD_S,
-        uncertainty=load_sim_config(logs / "sim.yaml")[1],
+        uncertainty=load_sim_config(holder.folder / "sim.yaml")[1],
         record=("error",),
     )
     off_window = offline.time_s >= HOLD_S

@@ -31,6 +31,7 @@ The parameters `controller` and `gravity` always show the active mode: a switch 
 
 from __future__ import annotations
 
+import gc
 import time
 from dataclasses import replace
 
@@ -358,6 +359,7 @@ def main(args=None):
     node = None
     try:
         node = JointControllerNode()
+        gc.freeze()  # start-up objects out of the collector's way: shorter GC pauses in the loop
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
