@@ -267,6 +267,9 @@ def test_joint_states_flow_and_commands_are_applied(ros_node, system):
     assert float(values["joint_state_rate_hz"]) > 0.6 / PERIOD_S
     assert values["rtt_ms_mean"] != "" and float(values["rtt_ms_mean"]) < 50.0
     assert float(values["command_delay_periods_mean"]) >= 1.0
+    # The reader thread waits at most 5 ms per pass: its longest gap is at least one wait
+    # (the device sends a state per period) and, on a working run, far below a second.
+    assert 1.0 <= float(values["reader_max_gap_ms"]) < 1000.0, values["reader_max_gap_ms"]
 
 
 def test_garbage_on_the_line_is_counted_and_ignored(ros_node, system):

@@ -319,7 +319,8 @@ def test_drinking_through_the_serial_path_matches_the_simulator(ros_node, stack)
             if result.success or not pause:
                 break
             problem = f"the task failed ({result.message}) after a pause of the machine: {pause}"
-        print(f"\nattempt {holder.attempt}: {problem}\n{outputs(holder.procs)}")
+        gap = diags[-1].get("reader_max_gap_ms", "?") if diags else "?"
+        print(f"\nattempt {holder.attempt}: {problem}; bridge reader's longest gap {gap} ms\n{outputs(holder.procs)}")
         assert holder.attempt < ATTEMPTS, f"{problem}, {ATTEMPTS} attempts\n" + outputs(holder.procs)
         holder.restart()
         states.clear()

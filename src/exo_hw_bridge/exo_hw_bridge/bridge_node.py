@@ -28,6 +28,7 @@ from __future__ import annotations
 import gc
 import sys
 import threading
+import time
 import traceback
 
 import rclpy
@@ -200,6 +201,7 @@ class SerialBridge(Node):
             f"stale after {transport.stale_timeout_s * 1e3:.0f} ms, auto_enable {self._core.want_enabled}"
         )
         self.failure: Exception | None = None  # set if the reader thread died
+        self.reader_max_gap_s = 0.0  # longest time between two passes of the reader thread, s
         self._stop = threading.Event()
         self._reader = threading.Thread(target=self._read_loop, name="serial_reader", daemon=True)
         self._reader.start()
@@ -207,8 +209,14 @@ class SerialBridge(Node):
     # --- the reader thread ----------------------------------------------------------------
     def _read_loop(self):
         core = self._core
+        last = time.monotonic()
         try:
             while not self._stop.is_set() and rclpy.ok():
+                now = time.monotonic()
+                # Longest time between two passes (at most READER_WAIT_S plus the work when
+                # healthy): a stall of this process or of the machine shows here.
+                self.reader_max_gap_s = max(self.reader_max_gap_s, now - last)
+                last = now
                 events = core.poll()
                 self._publish_events(events)
                 if not events.frames:
@@ -307,6 +315,7 @@ class SerialBridge(Node):
     # --- diagnostics ----------------------------------------------------------------------
     def _publish_diagnostics(self):
         level, message, values = self._core.diagnostics()
+        values["reader_max_gap_ms"] = f"{self.reader_max_gap_s * 1e3:.1f}"
         status = DiagnosticStatus(name="exo_hw_bridge: serial_bridge", hardware_id=self._port)
         status.level = _LEVELS[level]
         status.message = message
