@@ -40,19 +40,23 @@ offline RMSE at 4 ms and at 2 ms differ by less than 0.1 mrad. Time scale 0.2 (1
 0.1: with the calibrated actuator gain the arm's peak speed at x0.1 is 1.9 rad/s offline, too
 close to the controller's 2 rad/s velocity trip for a loop with real-time jitter (x0.2:
 1.0 rad/s). The controller's watchdog is 0.3 s here (default 0.1 s): this virtual machine
-is sometimes paused for 100-150 ms as a whole (seen: SCHED_FIFO processes skipping 60 ms),
+is sometimes paused for 100-150 ms as a whole (seen: real-time processes skipping 60 ms),
 and a tripped watchdog re-bases the reference on the measured pose mid-task, so the next
 planned segment starts with a jump. The watchdogs themselves are test_bridge_ros.py's and
 the controller's own tests' subject.
 
-The three processes of the control loop (device, bridge, controller) run with real-time
-priority (SCHED_FIFO 20 through chrt; nice -10 where that is not permitted), as the control
-processes of an exoskeleton computer would. A loop through two DDS hops and a pty must
-answer within about a period; on this machine, whose other suites keep both cores busy,
-normal-priority processes stall for 50 ms and more (seen: the device watchdog tripping, the
-arm sagging, and the torque burst that follows tripping the controller's velocity limit),
-nice -10 still for 26 ms (a 1 ms sleep loop, 10 s), SCHED_FIFO for 12 ms. The loop needs
-about 0.8 of a core at 250 Hz; the kernel's RT throttling (95 %) bounds what it can take.
+The three processes of the control loop (device, bridge, controller) run at nice -10 (where
+permitted), ahead of everything else on the machine. A loop through two DDS hops and a pty
+must answer within about a period; at normal priority, with other suites keeping both cores
+busy, processes stalled for 50 ms and more (seen: the device watchdog tripping, the arm
+sagging, and the torque burst that follows tripping the controller's velocity limit).
+
+An earlier version ran them SCHED_FIFO 20 (chrt): shorter sleep jitter (12 ms against 26 ms
+in a 1 ms sleep loop). But the loop needs about 0.8 of a core at 250 Hz, and the kernel's
+RT throttling (sched_rt_runtime_us 950000 per 1 s; dmesg: "sched: RT throttling
+activated") then stops every real-time task for the rest of a period. Measured: 0.3 s
+stalls of the bridge (its reader thread's longest gap 288-335 ms) in 8 of 22 runs with
+SCHED_FIFO, and in 0 of 20 with nice -10, back to back on 2026-12-13.
 The motors are enabled (/exo/bridge/enable; the bridge runs with auto_enable false) only
 once every process is up and the controller streams. A start-up whose loop is disturbed
 before the goal is accepted (a pause of the virtual machine trips a watchdog, the arm
@@ -88,8 +92,9 @@ HOLD_S = 8.0 * TIME_SCALE  # drinking.yaml's initial hold, scaled
 
 
 def loop_priority() -> list:
-    """Command prefix giving the control loop's processes priority (see the module docstring)."""
-    for prefix in (["chrt", "-f", "20"], ["nice", "-n", "-10"]):
+    """Command prefix giving the control loop's processes priority (see the module docstring:
+    nice -10, not SCHED_FIFO, which RT throttling stalls for 0.3 s)."""
+    for prefix in (["nice", "-n", "-10"],):
         if shutil.which(prefix[0]):
             probe = subprocess.run([*prefix, "true"], capture_output=True, text=True)
             if probe.returncode == 0 and not probe.stderr:
@@ -221,13 +226,11 @@ def stamp_s(stamp) -> float:
     return stamp.sec + stamp.nanosec * 1e-9
 
 
-#: Attempts the test may take. A stall of 0.3 s (seen in about half of the first attempts
-#: in one series of runs here, never twice in a row: the controller's watchdog fires on
-#: time while no state comes, then the device reports its own watchdog trip, so the
-#: emulated device's process or its pty stood still; the cause is not known) trips a
-#: watchdog, the motors go off, the arm drops and the returning torque trips the velocity
-#: limit: that says nothing about tracking, this test's subject, so the whole stack is
-#: started afresh. A start-up that does not reach an accepted goal on
+#: Attempts the test may take. A stall of the machine (under SCHED_FIFO, RT throttling
+#: stalled the loop for 0.3 s in 8 of 22 runs; at nice -10 none in 20, but a virtual machine
+#: may still pause) trips a watchdog, the motors go off, the arm drops and the returning
+#: torque trips the velocity limit: that says nothing about tracking, this test's subject,
+#: so the whole stack is started afresh. A start-up that does not reach an accepted goal on
 #: a healthy loop, and a failed task with a watchdog trip in it, are retried; a failed task
 #: without one, or wrong tracking, fails at once.
 ATTEMPTS = 3
