@@ -37,7 +37,7 @@ from trajectory_msgs.msg import JointTrajectory
 from exo_control.reference import ReferenceQueue, segment_from_trajectory_msg
 from exo_msgs.msg import ControllerState, GloveCommand
 from exo_planning.robot_model import ACTUATED_JOINTS
-from exo_planning.task_sequencer_node import seconds_to_stamp, stamp_to_seconds
+from exo_planning.stamps import seconds_to_stamp, stamp_to_seconds
 
 #: Order of the joints in the published ControllerState (not ACTUATED_JOINTS on purpose).
 STATE_ORDER = ("elbow_flexion", "shoulder_abduction", "shoulder_flexion")

@@ -37,7 +37,6 @@ from dataclasses import replace
 
 import numpy as np
 import rclpy
-from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
 from rclpy.clock import Clock, ClockType
@@ -56,21 +55,12 @@ from exo_control.reference import ReferenceQueue, ReferenceQueueError, segment_f
 from exo_msgs.msg import ControllerState, JointCommand
 from exo_msgs.srv import SetControlMode
 from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
+from exo_planning.stamps import seconds_to_stamp, stamp_to_seconds
 from exo_planning.trajectory import TrajectoryError
 
 #: ROS parameter name of each gain: <joint>.<gain> (lambda is a Python keyword, so the
 #: law's argument is called lam; the parameter keeps the paper's name).
 GAIN_PARAMETERS = {"k1": "k1", "k2": "k2", "rho": "rho", "lambda": "lam"}
-
-
-def stamp_seconds(stamp) -> float:
-    return stamp.sec + stamp.nanosec * 1e-9
-
-
-def seconds_to_stamp(seconds: float) -> Time:
-    """A builtin_interfaces/Time for a non-negative time in s (nanosecond resolution)."""
-    sec, nanosec = divmod(int(round(max(seconds, 0.0) * 1e9)), 1_000_000_000)
-    return Time(sec=sec, nanosec=nanosec)
 
 
 class JointControllerNode(Node):
@@ -183,7 +173,7 @@ class JointControllerNode(Node):
             return
         q = np.asarray(msg.position, dtype=float)[index]
         dq = np.asarray(msg.velocity, dtype=float)[index]
-        t = stamp_seconds(msg.header.stamp)
+        t = stamp_to_seconds(msg.header.stamp)
         if self._reference is None:
             hold = q if np.all(np.isfinite(q)) else np.zeros(3)
             self._reference = ReferenceQueue(hold)
@@ -231,7 +221,7 @@ class JointControllerNode(Node):
         out = self._controller.check_watchdog(now)
         if out is not None:
             self.get_logger().warning(f"{out.safety_reason}; output {out.safety_state}", throttle_duration_sec=1.0)
-            self._publish(seconds_to_stamp(now), out)
+            self._publish(seconds_to_stamp(max(now, 0.0)), out)
 
     # --- references -----------------------------------------------------------------------
     def _on_trajectory(self, msg: JointTrajectory):
@@ -350,7 +340,7 @@ class JointControllerNode(Node):
         diag.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         array = DiagnosticArray(status=[diag])
         now = self._state_time_now()
-        array.header.stamp = self.get_clock().now().to_msg() if now is None else seconds_to_stamp(now)
+        array.header.stamp = self.get_clock().now().to_msg() if now is None else seconds_to_stamp(max(now, 0.0))
         self._diag_pub.publish(array)
 
 

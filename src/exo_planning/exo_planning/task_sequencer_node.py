@@ -25,7 +25,6 @@ from dataclasses import dataclass, field
 import numpy as np
 import rclpy
 from builtin_interfaces.msg import Duration
-from builtin_interfaces.msg import Time as TimeMsg
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
@@ -43,6 +42,7 @@ from exo_msgs.msg import ControllerState, GloveCommand, TaskStatus
 from exo_msgs.srv import StartTask
 from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
 from exo_planning.sequencer import DEFAULT_USER_TASK_DIR, SequencerError, TaskRun, find_task
+from exo_planning.stamps import seconds_to_stamp, stamp_to_seconds
 from exo_planning.tasks import TaskError, load_task
 from exo_planning.trajectory import JointTrajectorySpline
 
@@ -53,18 +53,6 @@ APPROACH_SPEED_FRACTION = 0.5
 CONTROLLER_STATE_DEPTH = 1000
 #: Safety states of ControllerState that abort a running task (latched in the controller).
 ABORTING_SAFETY_STATES = ("estop", "fault")
-
-
-def seconds_to_stamp(seconds: float):
-    """builtin_interfaces/Time from seconds (exact nanoseconds, no float drift)."""
-    ns = int(round(seconds * 1e9))
-    if ns < 0:
-        raise ValueError(f"a stamp cannot be negative, got {seconds} s")
-    return TimeMsg(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
-
-
-def stamp_to_seconds(stamp) -> float:
-    return stamp.sec + stamp.nanosec * 1e-9
 
 
 def spline_to_msg(spline: JointTrajectorySpline, stamp_s: float) -> JointTrajectory:
