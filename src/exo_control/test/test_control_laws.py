@@ -19,6 +19,7 @@ from exo_control.laws import (
 )
 
 EPS = np.finfo(float).eps
+SUBNORMAL = np.finfo(float).smallest_subnormal  # 5e-324
 K1 = np.array([11.0, 18.0, 11.0])  # Table II
 K2 = np.array([0.44, 1.08, 0.22])
 RHO = np.array([0.8, 0.8, 0.3])
@@ -96,9 +97,12 @@ def test_rule_blend_equals_tanh_boundary_layer(s, u_eq, rho, lam):
     mu1, mu2 = fuzzy_memberships(s, lam)
     u = fuzzy_switching_blend(mu1, mu2, *fuzzy_rule_outputs(u_eq, rho))
     expected = u_eq + rho * np.tanh(lam * s / 2.0)
-    assert abs(u - expected) <= 8 * EPS * (abs(u_eq) + rho)
+    # Relative to the operands, plus a few subnormal steps: the references themselves round
+    # to zero when their terms underflow (u_eq = 5e-324, rho = 0: 0.5 * 5e-324 -> 0.0).
+    tolerance = 8 * EPS * (abs(u_eq) + rho) + 4 * SUBNORMAL
+    assert abs(u - expected) <= tolerance
     literal = mu1 * (u_eq + rho) + mu2 * (u_eq - rho)  # eq. (20) as printed
-    assert abs(u - literal) <= 8 * EPS * (abs(u_eq) + rho)
+    assert abs(u - literal) <= tolerance
 
 
 def test_fsmc_law_equals_u_eq_plus_rho_tanh_over_random_inputs():
