@@ -331,8 +331,10 @@ def test_device_silent_goes_stale_and_the_controller_watchdog_trips(ros_node, sy
     t_cont = time.monotonic()
     w.spin_until(lambda: len(w.states_since(t_cont)) > 100, 20.0, "joint states resume")
     w.spin_until(lambda: any(s == "ok" and t > t_cont for t, s in w.safety), 10.0, "controller recovers")
-    # the device's own watchdog took the motors off while no command came; the bridge
+    # the device's own watchdog took the motors off while no command came (its report can
+    # come a diagnostics period after the states resume, so wait for the count); the bridge
     # enabled it again once states and commands resumed
+    w.diag_where(lambda v: int(v.get("device_watchdog_trips", "0")) > trips_before, 10.0, "device watchdog trip")
     after = w.diag_where(lambda v: v.get("device_mode") == "enabled" and v.get("stale") == "false", 10.0, "re-enabled")
     assert int(after[3]["device_watchdog_trips"]) > trips_before
 
