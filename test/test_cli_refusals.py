@@ -26,6 +26,8 @@ REFUSALS = [
     (["drinking", "--exit-after-task"], "--exit-after-task needs --gui"),
     (["drinking", "--gui-port", "9000"], "--gui-port needs --gui"),
     (["drinking", "--gui", "--gui-port", "70000"], "--gui-port 70000: a TCP port is 0 (any free one) to 65535"),
+    (["drinking", "--namespace", "2nd_arm"], "--namespace '2nd_arm': a ROS namespace is names of letters"),
+    (["drinking", "--namespace", "left//arm"], "--namespace 'left//arm': a ROS namespace"),
 ]
 
 

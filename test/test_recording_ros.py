@@ -139,6 +139,12 @@ def test_bag_counts_and_metadata_match_what_was_published(recording):
     )
     for topic in PUBLISHED_TOPICS:
         assert counted[topic] == recording["published"][topic], f"{topic}: recorded {counted[topic]}"
+    # Log times are the middleware's reception times (the recorder runs on wall time): on
+    # one host the same clock as the publisher's source stamps, so never before them.
+    from exo_bringup.bag import read_raw
+
+    for message in read_raw(bag, PUBLISHED_TOPICS):
+        assert message.publish_time_ns <= message.log_time_ns, message.topic
     for topic, channel in channels.items():
         assert channel.message_encoding == "cdr"
         assert summary.schemas[channel.schema_id].encoding == "ros2msg"

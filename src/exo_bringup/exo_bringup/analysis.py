@@ -51,8 +51,10 @@ from pathlib import Path
 import numpy as np
 
 DEFAULT_CUTOFF_HZ = 5.0
-CONTROLLER_TOPIC = "/exo/controller_state"
-STATUS_TOPIC = "/exo/task/status"
+#: The stack's topics the analysis reads, relative: a bag of a namespaced stack holds them
+#: under its namespace (bag.stack_topic finds them).
+CONTROLLER_TOPIC = "exo/controller_state"
+STATUS_TOPIC = "exo/task/status"
 
 
 class AnalysisError(Exception):
@@ -296,21 +298,26 @@ def tracking_error(states) -> tuple[np.ndarray, str]:
 def load_series(path) -> BagSeries:
     from exo_bringup.bag import (
         BagError,
+        bag_summary,
         controller_state_arrays,
         is_complete,
         mcap_files,
         read_messages,
+        stack_topic,
         task_status_arrays,
     )
 
     path = Path(path)
     try:
         recovered = not all(is_complete(f) for f in mcap_files(path))
+        recorded = bag_summary(path)
+        controller_topic = stack_topic(recorded, CONTROLLER_TOPIC)
+        status_topic = stack_topic(recorded, STATUS_TOPIC)
         controller_msgs, status_msgs = [], []
-        for m in read_messages(path, [CONTROLLER_TOPIC, STATUS_TOPIC]):
-            (controller_msgs if m.topic == CONTROLLER_TOPIC else status_msgs).append(m.msg)
+        for m in read_messages(path, [controller_topic, status_topic]):
+            (controller_msgs if m.topic == controller_topic else status_msgs).append(m.msg)
         if not controller_msgs:
-            raise AnalysisError(f"{path}: no {CONTROLLER_TOPIC} messages; nothing to analyse")
+            raise AnalysisError(f"{path}: no {controller_topic} messages; nothing to analyse")
         states = controller_state_arrays(controller_msgs)
         status, later_tasks = first_task(task_status_arrays(status_msgs))
     except BagError as exc:

@@ -436,6 +436,22 @@ def bag_summary(path) -> dict:
     return out
 
 
+def stack_topic(recorded, name: str) -> str:
+    """The recorded name of a stack's topic given relative (e.g. "exo/controller_state").
+
+    recorded: the bag's topic names (bag_summary's keys do). A stack in the root namespace
+    records "/name"; one started with a namespace records "/NS/name". The root one is taken
+    when present, else the only namespaced one; several namespaces raise BagError, which
+    names them. "/name" comes back when the bag has none (the caller says it is missing)."""
+    name = name.lstrip("/")
+    if "/" + name in recorded:
+        return "/" + name
+    found = sorted(topic for topic in recorded if topic.endswith("/" + name))
+    if len(found) > 1:
+        raise BagError(f"{name} was recorded in several namespaces ({', '.join(found)}); analyse one stack per bag")
+    return found[0] if found else "/" + name
+
+
 def repair_bag(path) -> dict:
     """Make an interrupted recording a complete bag again (as `ros2 bag reindex` would, and more).
 

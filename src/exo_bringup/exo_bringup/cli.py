@@ -40,6 +40,8 @@ from exo_bringup.system import (
     MODES,
     OptionsError,
     SystemOptions,
+    namespace_remaps,
+    normalize_namespace,
     ros_args,
 )
 from exo_bringup.system import system_nodes as build_system_nodes
@@ -176,7 +178,7 @@ def _print_progress(status, last_phase: str) -> None:
 
 
 #: Topics that exist from the start and must be recorded from the first control cycle on.
-RECORDED_FROM_START = ("/joint_states", "/exo/joint_commands", "/exo/controller_state", "/exo/trajectory", "/clock")
+RECORDED_FROM_START = ("joint_states", "exo/joint_commands", "exo/controller_state", "exo/trajectory", "/clock")
 
 
 def _recorder_ready(node, options) -> bool:
@@ -186,11 +188,13 @@ def _recorder_ready(node, options) -> bool:
     if not options.record:
         return True
     try:
-        subscribed = {name for name, _ in node.get_subscriber_names_and_types_by_node("recorder", "/")}
+        subscribed = {name for name, _ in node.get_subscriber_names_and_types_by_node("recorder", node.get_namespace())}
     except Exception:  # the recorder is not in the graph yet
         return False
-    # A topic nobody publishes yet (no /clock on hardware) cannot be subscribed to.
-    offered = {topic for topic in RECORDED_FROM_START if node.count_publishers(topic) > 0}
+    # A topic nobody publishes yet (no /clock on hardware) cannot be subscribed to. Names
+    # are compared resolved (namespace and the /clock remapping applied), as the recorder has them.
+    resolved = {node.resolve_topic_name(topic) for topic in RECORDED_FROM_START}
+    offered = {topic for topic in resolved if node.count_publishers(topic) > 0}
     return bool(offered) and offered <= subscribed
 
 
@@ -215,6 +219,7 @@ def run_task(args) -> int:
         control_period_s=args.control_period,
         autostart_sim=False,
         enable_after_startup=args.hardware != "sim",
+        namespace=args.namespace,
     )
     # Every refusal comes before anything starts or is written, in one line, exit code 2.
     if (args.exit_after_task or args.gui_port is not None) and not args.gui:
@@ -249,6 +254,8 @@ def run_task(args) -> int:
     from exo_msgs.msg import TaskStatus
 
     print(f"exo run {args.task}: controller {args.controller}, gravity {args.gravity}, {args.hardware} ({mode})")
+    if options.namespace:
+        print(f"  namespace: {normalize_namespace(options.namespace)}")
     print(f"  output: {out}")
     supervisor = Supervisor(specs, out / "logs")
     interrupted = False
@@ -260,7 +267,8 @@ def run_task(args) -> int:
     # Ctrl-C is this process's to handle (KeyboardInterrupt: stop every process in order),
     # not rclpy's (which would shut the context down under the loop below).
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
-    node = rclpy.create_node("exo_run")
+    # exo run's own node is in the stack's namespace, so its names resolve as the stack's do.
+    node = rclpy.create_node("exo_run", cli_args=["--ros-args", *namespace_remaps(options.namespace)])
     result = None
     control_failures = []  # the plant side's, over the task (the sequencer judges the controller's)
     diagnostics = {}  # status name -> (level, message, values) of its latest /diagnostics
@@ -271,15 +279,15 @@ def run_task(args) -> int:
         started = time.monotonic()
         while True:
             supervisor.check()
-            names = set(node.get_node_names())
-            if expected <= names and node.count_subscribers("/joint_states") >= 1 and _recorder_ready(node, options):
+            names = {name for name, ns in node.get_node_names_and_namespaces() if ns == node.get_namespace()}
+            if expected <= names and node.count_subscribers("joint_states") >= 1 and _recorder_ready(node, options):
                 break
             if time.monotonic() > deadline:
                 raise ProcessDied(
                     f"nodes not discovered within {args.discovery_timeout} s: missing {sorted(expected - names)}"
                 )
             rclpy.spin_once(node, timeout_sec=0.05)
-        client = ActionClient(node, ExecuteTask, "/exo/execute_task")
+        client = ActionClient(node, ExecuteTask, "exo/execute_task")
         while not client.wait_for_server(timeout_sec=0.2):
             supervisor.check()
             if time.monotonic() > deadline:
@@ -288,12 +296,12 @@ def run_task(args) -> int:
         if options.gui:
             print(f"  operator console: {console_url(supervisor) or 'see logs/operator_console.log'}")
         status_box = {}
-        node.create_subscription(TaskStatus, "/exo/task/status", lambda m: status_box.__setitem__("s", m), 10)
+        node.create_subscription(TaskStatus, "exo/task/status", lambda m: status_box.__setitem__("s", m), 10)
         # every status of the plant's node (exo_sim or the bridge), for its verdict over the task
         plant_history, plant_status = [], SIM_STATUS_NAME if options.hardware == "sim" else BRIDGE_STATUS
         node.create_subscription(
             DiagnosticArray,
-            "/diagnostics",
+            "diagnostics",
             lambda m: _keep_diagnostics(m, diagnostics, plant_history, plant_status),
             50,
         )
@@ -311,7 +319,7 @@ def run_task(args) -> int:
         if not handle.accepted:
             raise ProcessDied(f"the task sequencer refused the goal {args.task!r} (see {out / 'logs'})")
         if options.hardware == "sim":
-            start = node.create_client(Trigger, "/exo/sim/start")
+            start = node.create_client(Trigger, "exo/sim/start")
             if not start.wait_for_service(timeout_sec=10.0):
                 raise ProcessDied("the simulator's start service did not appear")
             start_future = start.call_async(Trigger.Request())
@@ -498,7 +506,7 @@ def enable_motors(node, supervisor, diagnostics: dict) -> None:
     import rclpy
     from std_srvs.srv import Trigger
 
-    enable = node.create_client(Trigger, "/exo/bridge/enable")
+    enable = node.create_client(Trigger, "exo/bridge/enable")
     deadline = time.monotonic() + ENABLE_TIMEOUT_S
     while not enable.wait_for_service(timeout_sec=0.1):
         supervisor.check()
@@ -641,6 +649,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--gui-port",
         type=int,
         help=f"with --gui: the console's port (default {DEFAULT_CONSOLE_PORT}; 0 = a free one, printed)",
+    )
+    run.add_argument(
+        "--namespace",
+        default="",
+        help="ROS namespace of the whole stack (default: none), e.g. left_arm: several stacks share a domain",
     )
     run.add_argument("--no-record", action="store_true", help="do not record a bag")
     run.add_argument("--discovery-timeout", type=float, default=60.0, help="s")

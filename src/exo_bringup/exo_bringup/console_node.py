@@ -162,7 +162,7 @@ class OperatorConsole(Node):
         ):
             self.declare_parameter(name, getattr(ConsoleConfig, name))  # the defaults are ConsoleConfig's
         self.declare_parameter("tasks", list(DEFAULT_TASKS))
-        self.declare_parameter("controller_node", "/joint_controller")
+        self.declare_parameter("controller_node", "joint_controller")  # relative: in this node's namespace
         self.declare_parameter("web_dir", "")
         # A string array without default (an empty list would be typed as bytes): unset is none.
         self.declare_parameter("allowed_hosts", rclpy.parameter.Parameter.Type.STRING_ARRAY)
@@ -186,9 +186,13 @@ class OperatorConsole(Node):
                 f"bind_address {self.config.bind_address}: the console has no authentication; anyone who can "
                 "reach this port can command the exoskeleton"
             )
-        self.controller_node = str(p("controller_node").value).rstrip("/") or "/joint_controller"
+        # The fully qualified name: what /parameter_events carries and services hang from.
+        self.controller_node = str(p("controller_node").value).rstrip("/") or "joint_controller"
         if not self.controller_node.startswith("/"):
-            self.controller_node = "/" + self.controller_node
+            self.controller_node = f"{self.get_namespace().rstrip('/')}/{self.controller_node}"
+        # Warnings of this stack's nodes only: /rosout is shared by every stack in the domain,
+        # and a node in namespace /a/b logs as "a.b.<name>".
+        self._log_prefix = self.get_namespace().strip("/").replace("/", ".")
 
         self.lock = threading.Lock()
         self.state = ConsoleState(self.config)
@@ -208,28 +212,28 @@ class OperatorConsole(Node):
         fast = QoSProfile(depth=200, reliability=ReliabilityPolicy.BEST_EFFORT)
         self._fast_subs = {
             "controller_state": self._sampler.create_subscription(
-                ControllerState, "/exo/controller_state", _never_called, fast, raw=True
+                ControllerState, "exo/controller_state", _never_called, fast, raw=True
             ),
             "joint_states": self._sampler.create_subscription(
-                JointState, "/joint_states", _never_called, fast, raw=True
+                JointState, "joint_states", _never_called, fast, raw=True
             ),
         }
-        self.create_subscription(GloveState, "/exo/glove/state", self._on_glove, 10)
-        self.create_subscription(TaskStatus, "/exo/task/status", self._on_task_status, 10)
-        self.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 10)
+        self.create_subscription(GloveState, "exo/glove/state", self._on_glove, 10)
+        self.create_subscription(TaskStatus, "exo/task/status", self._on_task_status, 10)
+        self.create_subscription(DiagnosticArray, "diagnostics", self._on_diagnostics, 10)
         self.create_subscription(ParameterEvent, "/parameter_events", self._on_parameter_event, 50)
         self.create_subscription(Log, "/rosout", self._on_log, 50)
-        self.estop_pub = self.create_publisher(Bool, "/exo/estop", 10)
-        self.glove_pub = self.create_publisher(GloveCommand, "/exo/glove/command", 10)
+        self.estop_pub = self.create_publisher(Bool, "exo/estop", 10)
+        self.glove_pub = self.create_publisher(GloveCommand, "exo/glove/command", 10)
         self.clients_ = {
-            "set_mode": self.create_client(SetControlMode, "/exo/controller/set_mode"),
+            "set_mode": self.create_client(SetControlMode, "exo/controller/set_mode"),
             "set_parameters": self.create_client(SetParameters, f"{self.controller_node}/set_parameters"),
             "get_parameters": self.create_client(GetParameters, f"{self.controller_node}/get_parameters"),
-            "estop": self.create_client(Trigger, "/exo/controller/estop"),
-            "reset": self.create_client(Trigger, "/exo/controller/reset"),
-            "task_stop": self.create_client(Trigger, "/exo/task/stop"),
+            "estop": self.create_client(Trigger, "exo/controller/estop"),
+            "reset": self.create_client(Trigger, "exo/controller/reset"),
+            "task_stop": self.create_client(Trigger, "exo/task/stop"),
         }
-        self.task_action = ActionClient(self, ExecuteTask, "/exo/execute_task")
+        self.task_action = ActionClient(self, ExecuteTask, "exo/execute_task")
         self._gains_fetching = False
         self._params_ready = False
         self._goal_handle = None
@@ -348,18 +352,24 @@ class OperatorConsole(Node):
 
     def _on_log(self, msg: Log):
         level = int.from_bytes(msg.level, "little") if isinstance(msg.level, bytes) else int(msg.level)
-        if level < LOG_WARN or msg.name == self.get_name():
+        if level < LOG_WARN or msg.name == self.get_logger().name:
             return
+        if self._log_prefix and not msg.name.startswith(self._log_prefix + "."):
+            return  # another stack's
         text = msg.msg if len(msg.msg) <= 300 else msg.msg[:297] + "..."
         now = time.monotonic()
         with self.lock:
             self._recent_logs = [e for e in self._recent_logs if now - e[0] < 5.0][-20:] + [(now, msg.name, text)]
             self.state.add_event(time.time(), "log", f"[{msg.name}] {text}", ok=False)
 
+    def _logger_name(self, node_name: str) -> str:
+        """The /rosout name of a node of this stack ("left.task_sequencer" in namespace /left)."""
+        return f"{self._log_prefix}.{node_name}" if self._log_prefix else node_name
+
     def recent_log(self, node_name: str, contains: str, since: float) -> str | None:
         with self.lock:
             for t, name, text in reversed(self._recent_logs):
-                if t >= since and name == node_name and contains in text:
+                if t >= since and name == self._logger_name(node_name) and contains in text:
                     return text
         return None
 

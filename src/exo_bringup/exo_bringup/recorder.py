@@ -8,9 +8,9 @@ What a bag written here looks like (the layout `ros2 bag record -s mcap` of Jazz
                               the type's .msg text followed by every dependency, each after a
                               line of 80 '=' and "MSG: pkg/Type"); one channel per topic
                               (message encoding "cdr", metadata offered_qos_profiles as rosbag2's
-                              YAML string and topic_type_hash); messages with log_time (the
-                              recorder's clock when the message arrived, ns) and publish_time
-                              (the publisher's source timestamp, ns).
+                              YAML string and topic_type_hash); messages with log_time (when
+                              the message was received, ns: see rosbag2_log_time_ns) and
+                              publish_time (the publisher's source timestamp, ns).
         metadata.yaml         rosbag2 metadata, version 9 (written when the recording is closed;
                               `exo bag recover` rebuilds it for a recording that was killed).
 
@@ -77,6 +77,19 @@ COMPRESSIONS = ("lz4", "zstd", "none")
 #: delivery lag). Half of the one second a kill may cost, the other half is the margin for a
 #: loaded machine.
 FLUSH_PERIOD_S = 0.5
+
+
+def rosbag2_log_time_ns(received_ns: int, clock_now_ns: int, use_sim_time: bool) -> int:
+    """A message's log time, ns, as rosbag2's recorder (Jazzy) gives it.
+
+    Wall time: the middleware's reception time (MessageInfo.received_timestamp), so that a
+    recorder whose callbacks lag still logs when each message arrived. With use_sim_time:
+    the recorder's clock at the callback (sim time has no reception stamp). A middleware
+    that gives no reception time (0) gets the clock too. The publish time is the source
+    timestamp in either case (ThreadedBagWriter.enqueue's publish_time_ns)."""
+    if use_sim_time or received_ns <= 0:
+        return int(clock_now_ns)
+    return int(received_ns)
 
 
 class RecorderError(Exception):

@@ -12,7 +12,8 @@ Parameters (read once at start-up, hence read-only):
     chunk_size (int)             bytes after which an MCAP chunk is closed (262144).
     compression (string)         chunk compression: lz4 | zstd | none (lz4).
     max_queued (int)             messages the writer thread may lag behind before it drops (100000).
-    use_sim_time (bool)          the standard one: log times follow /clock (as rosbag2 does).
+    use_sim_time (bool)          the standard one: log times follow /clock, else they are the
+                                 middleware's reception times (rosbag2_log_time_ns, as rosbag2 does).
 
 Subscriptions are raw (the serialized CDR bytes go to the file untouched). Topics that appear
 later are picked up by polling the graph; a topic is subscribed once it has a publisher and its
@@ -52,6 +53,7 @@ from exo_bringup.recorder import (
     import_message_class,
     message_definition,
     qos_profile_dict,
+    rosbag2_log_time_ns,
     type_description_hash,
 )
 from exo_bringup.system import DEFAULT_TOPICS
@@ -185,7 +187,7 @@ class Recorder(Node):
         self._gaps = SequenceGapDetector()
         self._pre_clock: list = []
         self._reported_error = False
-        self._diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self._diagnostics = self.create_publisher(DiagnosticArray, "diagnostics", 10)
         # Steady clock: with use_sim_time the node clock stands still until /clock moves
         # (exo run keeps the simulator paused until the recorder has subscribed).
         steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -249,12 +251,13 @@ class Recorder(Node):
 
     def _create_raw_subscription(self, msg_class, topic: str, entry: _Subscribed):
         clock = self.get_clock()
+        use_sim_time = bool(self.get_parameter("use_sim_time").value)
         enqueue = self._writer.enqueue
         observe = self._gaps.observe
         channel_id = entry.channel_id
 
         def on_message(data, info):
-            log_ns = clock.now().nanoseconds
+            log_ns = rosbag2_log_time_ns(info.get("received_timestamp", 0), clock.now().nanoseconds, use_sim_time)
             seq = info.get("publication_sequence_number")
             gap = observe(channel_id, seq)
             if gap and entry.single_publisher:

@@ -6,7 +6,8 @@ system from `system_nodes(options)`, so the two ways of starting it cannot drift
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import re
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from exo_bringup.console_core import ConsoleConfig
@@ -20,25 +21,57 @@ DEFAULT_CONSOLE_PORT = ConsoleConfig.port
 
 #: Topics the recorder writes by default: the control loop and the controller's tracking
 #: totals (what the task's verdict was judged on), the task and glove topics, the clock,
-#: diagnostics and the log.
+#: diagnostics and the log. Relative names resolve in the stack's namespace; /clock is
+#: remapped into it (namespace_remaps); /rosout is the one log of the whole ROS graph.
 DEFAULT_TOPICS = (
-    "/joint_states",
-    "/exo/joint_commands",
-    "/exo/controller_state",
-    "/exo/controller/tracking",
-    "/exo/trajectory",
-    "/exo/glove/command",
-    "/exo/glove/state",
-    "/exo/task/status",
-    "/exo/estop",
+    "joint_states",
+    "exo/joint_commands",
+    "exo/controller_state",
+    "exo/controller/tracking",
+    "exo/trajectory",
+    "exo/glove/command",
+    "exo/glove/state",
+    "exo/task/status",
+    "exo/estop",
     "/clock",
-    "/diagnostics",
+    "diagnostics",
     "/rosout",
 )
+
+#: A ROS 2 namespace: tokens of letters, digits and underscores (not starting with a digit),
+#: joined by single slashes (the rules of rcl's namespace validation).
+_NAMESPACE = re.compile(r"/?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*")
 
 
 class OptionsError(ValueError):
     """A system option is out of range; the message names it and the allowed values."""
+
+
+def normalize_namespace(namespace: str) -> str:
+    """The absolute form of a stack's namespace ("left" -> "/left"; "" or "/" -> "", none).
+
+    Raises OptionsError for a name rcl would refuse."""
+    namespace = str(namespace).strip()
+    if namespace in ("", "/"):
+        return ""
+    if not _NAMESPACE.fullmatch(namespace):
+        raise OptionsError(
+            f"--namespace {namespace!r}: a ROS namespace is names of letters, digits and '_' "
+            "(not starting with a digit) joined by '/', for example left_arm or rig2/left"
+        )
+    return namespace if namespace.startswith("/") else "/" + namespace
+
+
+def namespace_remaps(namespace: str) -> list:
+    """The remapping arguments (after --ros-args) that put a node into the stack's namespace.
+
+    Every name of the stack is relative, so `__ns` moves all of them. /clock is absolute
+    (rclpy's time source subscribes to it), so it is remapped too: two simulators in one
+    domain each drive only their own stack's sim time."""
+    namespace = normalize_namespace(namespace)
+    if not namespace:
+        return []
+    return ["-r", f"__ns:={namespace}", "-r", f"/clock:={namespace}/clock"]
 
 
 @dataclass(frozen=True)
@@ -56,6 +89,8 @@ class NodeSpec:
     #: A process of the real-time control loop (device, bridge, controller): `exo run` starts
     #: it ahead of everything else on the machine (LOOP_NICE, exo_bringup.cli).
     control_loop: bool = False
+    #: The stack's ROS namespace ("" = root), given to the node by namespace_remaps.
+    namespace: str = ""
 
 
 @dataclass(frozen=True)
@@ -77,8 +112,10 @@ class SystemOptions:
     control_period_s: float = 0.002
     autostart_sim: bool = True
     #: Hardware only: the bridge does not enable the motors by itself; the caller enables them
-    #: (/exo/bridge/enable) once every process is up (`exo run` does).
+    #: (exo/bridge/enable) once every process is up (`exo run` does).
     enable_after_startup: bool = False
+    #: The ROS namespace of every node and name of the stack ("" = the root namespace).
+    namespace: str = ""
 
     def validate(self) -> None:
         for name, allowed in (
@@ -100,6 +137,7 @@ class SystemOptions:
             )
         if not (self.control_period_s > 0.0):
             raise OptionsError("control period must be positive")
+        normalize_namespace(self.namespace)
         if not 0 <= self.gui_port <= 65535:
             raise OptionsError(f"--gui-port {self.gui_port}: a TCP port is 0 (any free one) to 65535")
 
@@ -146,7 +184,7 @@ def system_nodes(options: SystemOptions) -> list:
             port = (
                 str(Path(options.bag_dir).parent / "emulated_device.pty")
                 if options.bag_dir
-                else "/tmp/exo_emulated.pty"
+                else f"/tmp/exo_emulated{normalize_namespace(options.namespace).replace('/', '_')}.pty"
             )
             nodes.append(
                 NodeSpec(
@@ -198,14 +236,15 @@ def system_nodes(options: SystemOptions) -> list:
     nodes.append(NodeSpec("exo_planning", "task_sequencer", "task_sequencer", {**common, **user}))
     if options.gui:
         nodes.append(NodeSpec("exo_bringup", "operator_console", "operator_console", {"port": options.gui_port}))
-    return nodes
+    namespace = normalize_namespace(options.namespace)
+    return [replace(spec, namespace=namespace) for spec in nodes]
 
 
 def ros_args(spec: NodeSpec) -> list:
-    """`--ros-args -r __node:=NAME -p key:=value ...` for a node spec."""
+    """`--ros-args -r __node:=NAME [-r __ns:=NS -r /clock:=NS/clock] -p key:=value ...`."""
     if not spec.is_node:
         return list(spec.arguments)
-    args = list(spec.arguments) + ["--ros-args", "-r", f"__node:={spec.name}"]
+    args = list(spec.arguments) + ["--ros-args", "-r", f"__node:={spec.name}", *namespace_remaps(spec.namespace)]
     for key, value in spec.parameters.items():
         args += ["-p", f"{key}:={_param_literal(value)}"]
     return args

@@ -15,7 +15,7 @@ from launch.actions import DeclareLaunchArgument, ExecuteProcess, OpaqueFunction
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
-from exo_bringup.system import SystemOptions, ros_args, system_nodes
+from exo_bringup.system import SystemOptions, namespace_remaps, ros_args, system_nodes
 
 ARGUMENTS = {
     "task": ("drinking", "task whose scene the simulator sets up"),
@@ -28,7 +28,12 @@ ARGUMENTS = {
     "bag_dir": ("", "record to this rosbag2 folder (empty: no recording)"),
     "user": ("", "user profile name"),
     "gui": ("false", "start the operator console"),
+    "namespace": ("", "ROS namespace of the whole stack (empty: none)"),
 }
+
+
+def _ros_section(arguments: list) -> list:
+    return ["--ros-args", *arguments] if arguments else []
 
 
 def _nodes(context):
@@ -46,6 +51,7 @@ def _nodes(context):
         record=bool(value["bag_dir"]),
         gui=value["gui"].lower() in ("1", "true", "yes"),
         autostart_sim=True,
+        namespace=value["namespace"],
     )
     actions = []
     for spec in system_nodes(options):
@@ -56,7 +62,8 @@ def _nodes(context):
                     executable=spec.executable,
                     name=spec.name,
                     parameters=[spec.parameters],
-                    arguments=list(spec.arguments),
+                    # the namespace and the /clock remapping, as exo run gives them
+                    arguments=[*spec.arguments, *_ros_section(namespace_remaps(spec.namespace))],
                     output="screen",
                 )
             )

@@ -154,3 +154,15 @@ def test_truncated_bags_need_recovery_and_missing_bags_are_named(tmp_path):
     with pytest.raises(bagmod.BagError, match="no .mcap"):
         list(bagmod.read_raw(empty))
     shutil.rmtree(cut)
+
+
+def test_a_stack_topic_is_found_in_the_root_or_in_its_one_namespace():
+    assert bagmod.stack_topic({"/exo/controller_state", "/left/exo/controller_state"}, "exo/controller_state") == (
+        "/exo/controller_state"
+    )
+    assert bagmod.stack_topic({"/left/exo/controller_state", "/rosout"}, "exo/controller_state") == (
+        "/left/exo/controller_state"
+    )
+    assert bagmod.stack_topic({"/rosout"}, "exo/controller_state") == "/exo/controller_state"
+    with pytest.raises(bagmod.BagError, match="several namespaces"):
+        bagmod.stack_topic({"/left/exo/controller_state", "/right/exo/controller_state"}, "exo/controller_state")

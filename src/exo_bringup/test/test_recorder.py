@@ -32,6 +32,7 @@ from exo_bringup.recorder import (
     msg_dependencies,
     qos_profile_dict,
     qos_profiles_yaml,
+    rosbag2_log_time_ns,
     split_type_name,
     type_description_hash,
     yaml_profiles,
@@ -419,3 +420,12 @@ def test_sequence_gaps_count_lost_messages_only():
     assert gaps.observe("other", 3) == 0 and gaps.observe("t", None) == 0
     gaps.forget("t")
     assert gaps.observe("t", 9) == 0
+
+
+def test_log_time_is_the_reception_time_or_sim_time_as_in_rosbag2():
+    # rosbag2_transport's recorder (Jazzy): received_timestamp of the message info on wall
+    # time, the node clock with use_sim_time; the clock when the middleware gave no stamp.
+    received, callback_clock = 1_700_000_000_000_000_000, 1_700_000_000_004_000_000
+    assert rosbag2_log_time_ns(received, callback_clock, use_sim_time=False) == received
+    assert rosbag2_log_time_ns(received, 12_000_000, use_sim_time=True) == 12_000_000
+    assert rosbag2_log_time_ns(0, callback_clock, use_sim_time=False) == callback_clock

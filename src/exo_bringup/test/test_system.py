@@ -2,7 +2,15 @@
 
 import pytest
 
-from exo_bringup.system import DEFAULT_TOPICS, OptionsError, SystemOptions, ros_args, system_nodes
+from exo_bringup.system import (
+    DEFAULT_TOPICS,
+    OptionsError,
+    SystemOptions,
+    namespace_remaps,
+    normalize_namespace,
+    ros_args,
+    system_nodes,
+)
 
 
 def by_name(specs) -> dict:
@@ -77,3 +85,34 @@ def test_exo_run_enables_the_motors_itself_and_marks_the_control_loop():
     default = by_name(system_nodes(SystemOptions(hardware="emulated", mode="realtime", bag_dir="/tmp/run/bag")))
     assert "auto_enable" not in default["serial_bridge"].parameters
     assert not any(spec.control_loop for spec in by_name(system_nodes(SystemOptions(bag_dir="/tmp/b"))).values())
+
+
+def test_a_namespace_moves_every_node_and_its_clock_under_it():
+    specs = by_name(system_nodes(SystemOptions(bag_dir="/tmp/b", namespace="left_arm")))
+    for spec in specs.values():
+        args = ros_args(spec)
+        assert args[:7] == [
+            "--ros-args",
+            "-r",
+            f"__node:={spec.name}",
+            "-r",
+            "__ns:=/left_arm",
+            "-r",
+            "/clock:=/left_arm/clock",
+        ], spec.name
+    # the root namespace adds nothing: names resolve as they always did
+    assert namespace_remaps("") == namespace_remaps("/") == []
+    assert ros_args(by_name(system_nodes(SystemOptions(bag_dir="/tmp/b")))["exo_sim"])[3] == "-p"
+    # every default topic is relative but the two global ones
+    assert {t for t in DEFAULT_TOPICS if t.startswith("/")} == {"/clock", "/rosout"}
+
+
+@pytest.mark.parametrize("name, absolute", [("left", "/left"), ("/rig2/left", "/rig2/left"), ("_a1", "/_a1")])
+def test_namespaces_are_made_absolute(name, absolute):
+    assert normalize_namespace(name) == absolute
+
+
+@pytest.mark.parametrize("name", ["2x", "left/", "a//b", "a-b", "a b", "left.arm"])
+def test_names_rcl_refuses_are_refused(name):
+    with pytest.raises(OptionsError, match="a ROS namespace is names of letters"):
+        system_nodes(SystemOptions(namespace=name))

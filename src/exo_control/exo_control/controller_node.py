@@ -163,22 +163,22 @@ class JointControllerNode(Node):
         # in, never a backlog of poses it has left (in lockstep one state is in flight at a
         # time, so none is lost).
         newest_state = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
-        self._cmd_pub = self.create_publisher(JointCommand, "/exo/joint_commands", every_sample_qos())
-        self._state_pub = self.create_publisher(ControllerState, "/exo/controller_state", every_sample_qos())
-        self._monitor_pub = self.create_publisher(ControllerState, "/exo/controller/monitor", 10)
+        self._cmd_pub = self.create_publisher(JointCommand, "exo/joint_commands", every_sample_qos())
+        self._state_pub = self.create_publisher(ControllerState, "exo/controller_state", every_sample_qos())
+        self._monitor_pub = self.create_publisher(ControllerState, "exo/controller/monitor", 10)
         # Latched: a scorer that matches late (or restarts) receives the latest totals at once,
         # so it knows the window's opening and the safety state without waiting for a cycle.
         self._tracking_pub = self.create_publisher(
-            TrackingStatistics, "/exo/controller/tracking", latched_qos(TRACKING_HISTORY)
+            TrackingStatistics, "exo/controller/tracking", latched_qos(TRACKING_HISTORY)
         )
-        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(JointState, "/joint_states", self._on_joint_state, newest_state)
+        self._diag_pub = self.create_publisher(DiagnosticArray, "diagnostics", 10)
+        self.create_subscription(JointState, "joint_states", self._on_joint_state, newest_state)
         # Raw: a message's size is checked before it is deserialized (exo_planning.admission).
-        self.create_subscription(JointTrajectory, "/exo/trajectory", self._on_trajectory, 10, raw=True)
-        self.create_subscription(Bool, "/exo/estop", self._on_estop_topic, 10)
-        self.create_service(SetControlMode, "/exo/controller/set_mode", self._on_set_mode)
-        self.create_service(Trigger, "/exo/controller/estop", self._on_estop_service)
-        self.create_service(Trigger, "/exo/controller/reset", self._on_reset)
+        self.create_subscription(JointTrajectory, "exo/trajectory", self._on_trajectory, 10, raw=True)
+        self.create_subscription(Bool, "exo/estop", self._on_estop_topic, 10)
+        self.create_service(SetControlMode, "exo/controller/set_mode", self._on_set_mode)
+        self.create_service(Trigger, "exo/controller/estop", self._on_estop_service)
+        self.create_service(Trigger, "exo/controller/reset", self._on_reset)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         timeout = float(self.get_parameter("watchdog_timeout_s").value)
         self.create_timer(max(timeout / 4.0, 0.005), self._check_watchdog, clock=steady)

@@ -189,22 +189,22 @@ class SerialBridge(Node):
         )
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
-        self._state_pub = self.create_publisher(JointState, "/joint_states", LATEST_STATE_QOS)
-        self._glove_pub = self.create_publisher(GloveState, "/exo/glove/state", 10)
+        self._state_pub = self.create_publisher(JointState, "joint_states", LATEST_STATE_QOS)
+        self._glove_pub = self.create_publisher(GloveState, "exo/glove/state", 10)
         # A latched e-stop is announced again to every subscriber that matches later (a
         # restarted controller, a bridge restarted with a device fault pending): /exo/estop
         # stays volatile so that any publisher (a console, `ros2 topic pub`) reaches every
         # subscriber, and the latch holder re-announces instead of relying on durability.
         self._estop_pub = self.create_publisher(
-            Bool, "/exo/estop", 10, event_callbacks=PublisherEventCallbacks(matched=self._on_estop_matched)
+            Bool, "exo/estop", 10, event_callbacks=PublisherEventCallbacks(matched=self._on_estop_matched)
         )
-        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(JointCommand, "/exo/joint_commands", self._on_command, LATEST_COMMAND_QOS)
-        self.create_subscription(GloveCommand, "/exo/glove/command", self._on_glove, 10)
-        self.create_subscription(Bool, "/exo/estop", self._on_estop, 10)
-        self.create_service(Trigger, "/exo/bridge/reset", self._on_reset)
-        self.create_service(Trigger, "/exo/bridge/enable", self._on_enable)
-        self.create_service(Trigger, "/exo/bridge/disable", self._on_disable)
+        self._diag_pub = self.create_publisher(DiagnosticArray, "diagnostics", 10)
+        self.create_subscription(JointCommand, "exo/joint_commands", self._on_command, LATEST_COMMAND_QOS)
+        self.create_subscription(GloveCommand, "exo/glove/command", self._on_glove, 10)
+        self._estop_topic = self.create_subscription(Bool, "exo/estop", self._on_estop, 10).topic_name
+        self.create_service(Trigger, "exo/bridge/reset", self._on_reset)
+        self.create_service(Trigger, "exo/bridge/enable", self._on_enable)
+        self.create_service(Trigger, "exo/bridge/disable", self._on_disable)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(
             float(self.get_parameter("diagnostics_period_s").value), self._publish_diagnostics, clock=steady
@@ -300,7 +300,7 @@ class SerialBridge(Node):
         if self._core.host_estop:
             return  # latched already (its reason kept; this may be the bridge's own announcement)
         self.get_logger().error("E-STOP (topic): device e-stop sent; latched until /exo/bridge/reset")
-        self._core.estop("/exo/estop")
+        self._core.estop(self._estop_topic)
 
     def _answer(self, req, response, what: str):
         if isinstance(req, str):

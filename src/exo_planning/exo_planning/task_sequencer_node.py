@@ -150,22 +150,25 @@ class TaskSequencer(Node):
         # the node wakes at the rate of the clock and of the controller's statistics.
         quiet_pub = {"event_callbacks": PublisherEventCallbacks(use_default_callbacks=False)}
         quiet_sub = {"event_callbacks": SubscriptionEventCallbacks(use_default_callbacks=False)}
-        self._traj_pub = self.create_publisher(JointTrajectory, "/exo/trajectory", 10, **quiet_pub)
-        self._glove_pub = self.create_publisher(GloveCommand, "/exo/glove/command", 10, **quiet_pub)
-        self._status_pub = self.create_publisher(TaskStatus, "/exo/task/status", 10, **quiet_pub)
+        self._traj_pub = self.create_publisher(JointTrajectory, "exo/trajectory", 10, **quiet_pub)
+        self._glove_pub = self.create_publisher(GloveCommand, "exo/glove/command", 10, **quiet_pub)
+        self._status_pub = self.create_publisher(TaskStatus, "exo/task/status", 10, **quiet_pub)
         # The score comes from the controller's running totals, a few per control period:
         # the sequencer is not woken by every control cycle.
         self.create_subscription(
-            TrackingStatistics, "/exo/controller/tracking", self._on_tracking, latched_qos(TRACKING_DEPTH), **quiet_sub
+            TrackingStatistics, "exo/controller/tracking", self._on_tracking, latched_qos(TRACKING_DEPTH), **quiet_sub
         )
-        self.create_subscription(Bool, "/exo/estop", self._on_estop, 10, **quiet_sub)
-        self.create_subscription(String, "/exo/task/request", self._on_request, 10, **quiet_sub)
-        self.create_service(StartTask, "/exo/task/start", self._on_start_service)
-        self.create_service(Trigger, "/exo/task/stop", self._on_stop_service)
+        # Resolved names (in the node's namespace) for the log and the abort messages.
+        self._estop_topic = self.create_subscription(Bool, "exo/estop", self._on_estop, 10, **quiet_sub).topic_name
+        self._request_topic = self.create_subscription(
+            String, "exo/task/request", self._on_request, 10, **quiet_sub
+        ).topic_name
+        self.create_service(StartTask, "exo/task/start", self._on_start_service)
+        self.create_service(Trigger, "exo/task/stop", self._on_stop_service)
         self._action = ActionServer(
             self,
             ExecuteTask,
-            "/exo/execute_task",
+            "exo/execute_task",
             execute_callback=self._execute,
             goal_callback=self._on_goal,
             handle_accepted_callback=self._on_accepted,
@@ -314,12 +317,12 @@ class TaskSequencer(Node):
     def _on_request(self, msg: String):
         words = msg.data.split()
         if not words or len(words) > 2:
-            self.get_logger().warning(f"/exo/task/request: expected '<task> [time_scale]', got {msg.data!r}")
+            self.get_logger().warning(f"{self._request_topic}: expected '<task> [time_scale]', got {msg.data!r}")
             return
         try:
             scale = float(words[1]) if len(words) == 2 else 1.0
         except ValueError:
-            self.get_logger().warning(f"/exo/task/request: time_scale must be a number, got {words[1]!r}")
+            self.get_logger().warning(f"{self._request_topic}: time_scale must be a number, got {words[1]!r}")
             return
         self._start(words[0], scale, "topic")
 
@@ -391,12 +394,12 @@ class TaskSequencer(Node):
         with self._lock:
             fresh = self._estop is None
             if fresh:
-                self._estop = "/exo/estop"
+                self._estop = self._estop_topic
                 self._estop_at = self._now()
                 self._estop_acked = False
         if fresh:
-            self.get_logger().error("e-stop (/exo/estop): task aborted; a new goal is needed after the reset")
-        self._abort("e-stop (/exo/estop): motors off; reset the controller, then send a new goal")
+            self.get_logger().error(f"e-stop ({self._estop_topic}): task aborted; a new goal is needed after the reset")
+        self._abort(f"e-stop ({self._estop_topic}): motors off; reset the controller, then send a new goal")
 
     def _on_tracking(self, msg: TrackingStatistics):
         stamp = stamp_to_seconds(msg.header.stamp)

@@ -108,8 +108,8 @@ class TeachNode(Node):
         self._lock = threading.Lock()
         self._state = None  # (JointState, monotonic arrival time)
         self.state_received = threading.Event()
-        self.create_subscription(JointState, "/joint_states", self._on_joint_state, 10)
-        self.create_service(CapturePose, "/exo/teach/capture", self._on_capture)
+        self.create_subscription(JointState, "joint_states", self._on_joint_state, 10)
+        self.create_service(CapturePose, "exo/teach/capture", self._on_capture)
         self.get_logger().info(f"teach mode ready; captures go to {self.get_parameter('output_dir').value}")
 
     def _on_joint_state(self, msg: JointState):

@@ -212,16 +212,16 @@ class SimNode(Node):
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         # Every state is a sample the recorder must keep: a long publisher history
         # (exo_planning.qos); the command subscription keeps a short one.
-        self._state_pub = self.create_publisher(JointState, "/joint_states", every_sample_qos())
+        self._state_pub = self.create_publisher(JointState, "joint_states", every_sample_qos())
         self._clock_pub = self.create_publisher(ClockMsg, "/clock", every_sample_qos())  # the bag's time line
-        self._glove_pub = self.create_publisher(GloveState, "/exo/glove/state", 10)
-        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self._cmd_sub = self.create_subscription(JointCommand, "/exo/joint_commands", self._on_command, reliable)
-        self.create_subscription(GloveCommand, "/exo/glove/command", self._on_glove, 10)
-        self.create_service(Trigger, "/exo/sim/start", self._on_start)
-        self.create_service(ResetSim, "/exo/sim/reset", self._on_reset)
-        self.create_service(SetPayload, "/exo/sim/set_payload", self._on_set_payload)
-        self.create_service(InjectDisturbance, "/exo/sim/inject_disturbance", self._on_disturbance)
+        self._glove_pub = self.create_publisher(GloveState, "exo/glove/state", 10)
+        self._diag_pub = self.create_publisher(DiagnosticArray, "diagnostics", 10)
+        self._cmd_sub = self.create_subscription(JointCommand, "exo/joint_commands", self._on_command, reliable)
+        self.create_subscription(GloveCommand, "exo/glove/command", self._on_glove, 10)
+        self.create_service(Trigger, "exo/sim/start", self._on_start)
+        self.create_service(ResetSim, "exo/sim/reset", self._on_reset)
+        self.create_service(SetPayload, "exo/sim/set_payload", self._on_set_payload)
+        self.create_service(InjectDisturbance, "exo/sim/inject_disturbance", self._on_disturbance)
 
         self._state_msg = JointState(name=list(ACTUATED_JOINTS))
         self._clock_msg = ClockMsg()
