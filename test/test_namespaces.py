@@ -78,11 +78,13 @@ def test_no_message_crosses_between_the_stacks(two_stacks, namespace, task):
     wanted = [f"{ns}/joint_states", f"{ns}/exo/joint_commands", f"{ns}/clock", f"{ns}/exo/task/status"]
     for message in read_messages(tmp / namespace / "bag", wanted):
         by_topic.setdefault(message.topic, []).append(message.msg)
-    # Only this stack's task was ever reported on its status topic.
-    assert {m.task for m in by_topic[f"{ns}/exo/task/status"]} == {task}
-    # One simulator's clock: sim time only moves forward.
+    # Only this stack's task was ever reported on its status topic (idle statuses name none).
+    assert {m.task for m in by_topic[f"{ns}/exo/task/status"]} - {""} == {task}
+    # One simulator's clock: sim time never goes back, and once stepping (after the start
+    # service; before it the paused simulator repeats time 0) moves at every tick.
     clock = np.array([m.clock.sec + 1e-9 * m.clock.nanosec for m in by_topic[f"{ns}/clock"]])
-    assert np.all(np.diff(clock) > 0.0), "the clock stepped backwards: two simulators' ticks are interleaved"
+    assert np.all(np.diff(clock) >= 0.0), "the clock stepped backwards: two simulators' ticks are interleaved"
+    assert np.all(np.diff(clock[clock > 0.0]) > 0.0), "a tick repeated: two simulators' ticks are interleaved"
     # Every command answers a state of this stack's own plant (its stamp is that state's).
     states = {stamp_s(m.header) for m in by_topic[f"{ns}/joint_states"]}
     commands = [stamp_s(m.header) for m in by_topic[f"{ns}/exo/joint_commands"]]

@@ -148,12 +148,12 @@ def two_host_run(hosts, tmp_path_factory):
     finally:
         recorder_code = recorder.stop()
         console.stop()
-    assert recorder_code == 0, recorder.output()
+    assert recorder_code == 0, recorder.log_path.read_text(errors="replace")
     return {
         "chair_bag": out / "bag",
         "laptop_bag": laptop_bag,
         "console_state": state,
-        "console_log": console.output(),
+        "console_log": console.log_path.read_text(errors="replace"),
         "rx_bytes": rx_after - rx_before,
     }
 
