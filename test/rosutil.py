@@ -74,6 +74,8 @@ def take_pending(node) -> int:
                     taken_msg = sub.handle.take_message(sub.msg_type, sub.raw)
             except InvalidHandle:  # destroyed meanwhile (by a callback)
                 break
+            except RuntimeError as exc:  # rclpy's conversion to Python failed: name the topic
+                raise RuntimeError(f"taking a {sub.msg_type.__name__} from {sub.topic_name}: {exc}") from exc
             if taken_msg is None:
                 break
             sub.callback(taken_msg[0]) if message_only else sub.callback(*taken_msg)
