@@ -121,6 +121,8 @@ class System:
                 f"stale_timeout_s:={STALE_TIMEOUT_S}",
                 "-p",
                 f"diagnostics_period_s:={DIAG_PERIOD_S}",
+                "-p",
+                "autostart:=true",  # streaming from the start, as under a launch file
             ),
             "serial_bridge" if self.bridges == 1 else f"serial_bridge_{self.bridges}",
             self.logs,

@@ -22,8 +22,8 @@ disturbance's phase (offline, switching it off moves the per-joint RMSE by 2.0-7
 seed 2, x0.2). Friction, the human arm and actuator gain errors, the glove, the 14-bit encoder
 and the one-sample actuator delay are on, identical on both paths.
 
-The motors are enabled (/exo/bridge/enable; the bridge runs with auto_enable false) once every
-process is up and the controller streams, as `exo run` does: the emulated arm holds its pose
+The bridge is configured and activated (lifecycle transitions; it starts unconfigured) once
+every process is up and the controller streams, as `exo run` does: the emulated arm holds its pose
 until then, so the start-up of four processes (and the DDS matching of their endpoints) falls
 outside the controlled time.
 
@@ -142,7 +142,7 @@ def start_stack(logs: Path) -> list:
             + python_module(
                 "exo_hw_bridge.bridge_node",
                 *("--ros-args", "-p", f"port:={link}", "-p", f"config:={bridge_config(logs)}"),
-                *("-p", "stale_timeout_s:=0.05", "-p", "diagnostics_period_s:=0.5", "-p", "auto_enable:=false"),
+                *("-p", "stale_timeout_s:=0.05", "-p", "diagnostics_period_s:=0.5"),
             ),
             "serial_bridge",
             logs,
@@ -228,9 +228,10 @@ def stall_report(before: dict, during: list, after: dict) -> tuple:
 def test_drinking_through_the_serial_path_matches_the_simulator(ros_node, stack):
     procs, logs = stack
     from diagnostic_msgs.msg import DiagnosticArray
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState
     from rclpy.action import ActionClient
     from rclpy.qos import QoSProfile, ReliabilityPolicy
-    from std_srvs.srv import Trigger
 
     from exo_bringup.experiments.offline import run_task_offline
     from exo_msgs.action import ExecuteTask
@@ -254,14 +255,19 @@ def test_drinking_through_the_serial_path_matches_the_simulator(ros_node, stack)
 
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 50)
     client = ActionClient(node, ExecuteTask, "/exo/execute_task")
-    enable = node.create_client(Trigger, "/exo/bridge/enable")
+    change_state = node.create_client(ChangeState, "/serial_bridge/change_state")
 
-    # Motors on once every process is up and the controller streams.
+    def transition(label: str) -> None:
+        future = change_state.call_async(ChangeState.Request(transition=Transition(label=label)))
+        assert spin_until(node, future.done, 10.0) and future.result().success, label + "\n" + outputs(procs)
+
+    # The bridge configured (joint states flow), then the motors on once every process is up
+    # and the controller streams.
     assert client.wait_for_server(timeout_sec=60.0), "no task sequencer\n" + outputs(procs)
+    assert change_state.wait_for_service(timeout_sec=10.0)
+    transition("configure")
     assert spin_until(node, lambda: len(states) > 1.0 / PERIOD_S, 60.0), "no controller states\n" + outputs(procs)
-    assert enable.wait_for_service(timeout_sec=10.0)
-    future = enable.call_async(Trigger.Request())
-    assert spin_until(node, future.done, 10.0) and future.result().success, outputs(procs)
+    transition("activate")
     enabled_at = len(states)
 
     def settled():

@@ -17,6 +17,7 @@
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>lifecycle_msgs</exec_depend>
   <exec_depend>exo_msgs</exec_depend>
   <exec_depend>exo_planning</exec_depend>
   <exec_depend>exo_control</exec_depend>

@@ -496,32 +496,50 @@ def wait_until_ready(node, supervisor, status_box: dict, deadline: float) -> Non
         rclpy.spin_once(node, timeout_sec=0.05)
 
 
-def enable_motors(node, supervisor, diagnostics: dict) -> None:
-    """Hardware: switch the motors on once every process is up, and wait until the loop has run
-    ENABLE_SETTLE_S with the device enabled and the controller ok (ProcessDied if it does not).
-
-    The bridge runs with auto_enable false (SystemOptions.enable_after_startup): the arm stays
-    unpowered (the emulated one holds its pose) through the processes' start-up, when new DDS
-    endpoints are being matched (DISCOVERY_QUIET_S)."""
+def change_bridge_state(node, supervisor, transition: str, deadline: float) -> None:
+    """One lifecycle transition of serial_bridge (configure, activate, ...) through its
+    change_state service; ProcessDied with the bridge's own reason if it fails."""
     import rclpy
-    from std_srvs.srv import Trigger
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState
 
-    enable = node.create_client(Trigger, "exo/bridge/enable")
+    client = node.create_client(ChangeState, "serial_bridge/change_state")
+    try:
+        while not client.wait_for_service(timeout_sec=0.1):
+            supervisor.check()
+            if time.monotonic() > deadline:
+                raise ProcessDied("the bridge's lifecycle service did not appear")
+        request = ChangeState.Request(transition=Transition(label=transition))
+        future = client.call_async(request)
+        while not future.done():
+            supervisor.check()
+            rclpy.spin_once(node, timeout_sec=0.05)
+            if time.monotonic() > deadline:
+                raise ProcessDied(f"no answer from the bridge to {transition}")
+        if not future.result().success:
+            reasons = [
+                line for line in supervisor.log_text("serial_bridge").splitlines() if f"{transition} failed" in line
+            ]
+            why = reasons[-1].split(f"{transition} failed: ", 1)[-1] if reasons else "see logs/serial_bridge.log"
+            raise ProcessDied(f"the bridge could not {transition}: {why}")
+    finally:
+        node.destroy_client(client)
+
+
+def enable_motors(node, supervisor, diagnostics: dict) -> None:
+    """Hardware: configure the bridge (port open, device checked), activate it once every
+    process is up (the motors on), and wait until the loop has run ENABLE_SETTLE_S with the
+    device enabled and the controller ok (ProcessDied if it does not).
+
+    The bridge starts unconfigured (no autostart, SystemOptions.enable_after_startup): the
+    arm stays unpowered (the emulated one holds its pose) through the processes' start-up,
+    when new DDS endpoints are being matched (DISCOVERY_QUIET_S)."""
+    import rclpy
+
     deadline = time.monotonic() + ENABLE_TIMEOUT_S
-    while not enable.wait_for_service(timeout_sec=0.1):
-        supervisor.check()
-        if time.monotonic() > deadline:
-            raise ProcessDied("the bridge's enable service did not appear")
+    change_bridge_state(node, supervisor, "configure", deadline)
     _spin_for(node, supervisor, DISCOVERY_QUIET_S)
-    future = enable.call_async(Trigger.Request())
-    while not future.done():
-        supervisor.check()
-        rclpy.spin_once(node, timeout_sec=0.05)
-        if time.monotonic() > deadline:
-            raise ProcessDied("no answer from /exo/bridge/enable")
-    answer = future.result()
-    if not answer.success:
-        raise ProcessDied(f"the motors could not be enabled: {answer.message}")
+    change_bridge_state(node, supervisor, "activate", deadline)
     healthy_since = None
     trips_seen = None
     while True:

@@ -111,8 +111,8 @@ class SystemOptions:
     gui_port: int = DEFAULT_CONSOLE_PORT
     control_period_s: float = 0.002
     autostart_sim: bool = True
-    #: Hardware only: the bridge does not enable the motors by itself; the caller enables them
-    #: (exo/bridge/enable) once every process is up (`exo run` does).
+    #: Hardware only: the bridge (a managed node) starts unconfigured; the caller configures
+    #: and activates it once every process is up (`exo run` does). Else it autostarts.
     enable_after_startup: bool = False
     #: The ROS namespace of every node and name of the stack ("" = the root namespace).
     namespace: str = ""
@@ -209,8 +209,8 @@ def system_nodes(options: SystemOptions) -> list:
                 )
             )
         bridge = {"port": port, **user}
-        if options.enable_after_startup:
-            bridge["auto_enable"] = False
+        if not options.enable_after_startup:
+            bridge["autostart"] = True  # a launch file has no lifecycle manager
         nodes.append(NodeSpec("exo_hw_bridge", "serial_bridge", "serial_bridge", bridge, control_loop=True))
     nodes.append(
         NodeSpec(

@@ -78,12 +78,12 @@ def test_bad_options_are_refused_with_the_reason(options, message):
 def test_exo_run_enables_the_motors_itself_and_marks_the_control_loop():
     options = SystemOptions(hardware="emulated", mode="realtime", bag_dir="/tmp/run/bag", enable_after_startup=True)
     specs = by_name(system_nodes(options))
-    assert specs["serial_bridge"].parameters["auto_enable"] is False
+    assert "autostart" not in specs["serial_bridge"].parameters  # exo run drives its life cycle
     loop = {name for name, spec in specs.items() if spec.control_loop}
     assert loop == {"emulated_device", "serial_bridge", "joint_controller"}
-    # launch files (the default options) keep the bridge's automatic enable
+    # launch files (the default options) have no lifecycle manager: the bridge autostarts
     default = by_name(system_nodes(SystemOptions(hardware="emulated", mode="realtime", bag_dir="/tmp/run/bag")))
-    assert "auto_enable" not in default["serial_bridge"].parameters
+    assert default["serial_bridge"].parameters["autostart"] is True
     assert not any(spec.control_loop for spec in by_name(system_nodes(SystemOptions(bag_dir="/tmp/b"))).values())
 
 

@@ -17,6 +17,11 @@ a real pseudo-terminal (test/test_bridge_core.py). Behaviour (doc/protocol.md se
   commanding, and come back after a device watchdog trip or a reconnection as soon as
   commands resume (the controller re-bases on the measured pose when its own watchdog
   recovers, exo_control/safety.py). ``disable()`` turns this off until ``enable()``.
+- **Active**: torque and glove commands reach the device only while the core is active
+  (the serial_bridge node's lifecycle: ``activate()`` on activate, ``deactivate()`` on
+  deactivate, which also sends DISABLE); otherwise they are withheld and counted.
+  ``device_ready()`` says whether a configured device answers and is compatible (the
+  configure transition's check).
 - **Torque**: a command (N m, ACTUATED_JOINTS order) is converted to driver counts
   (calibration.py) and written at once. It is *withheld* while the device is stale or
   e-stopped: no state, no control, and the device's own watchdog (50 ms) then takes the
@@ -283,6 +288,7 @@ class BridgeCore:
         ack_timeout_s: float = 0.05,
         max_state_age_s: float = 0.1,
         clock_drift: float = 1e-3,
+        active: bool = True,
     ) -> None:
         if not isinstance(transport, SerialTransport):
             raise BridgeError(f"transport must be a SerialTransport, got {type(transport).__name__}")
@@ -297,6 +303,8 @@ class BridgeCore:
                 raise BridgeError(f"{name} must be a number of seconds in (0, 10], got {value!r}")
         if not isinstance(auto_enable, bool):
             raise BridgeError(f"auto_enable must be true or false, got {auto_enable!r}")
+        if not isinstance(active, bool):
+            raise BridgeError(f"active must be true or false, got {active!r}")
         self.transport = transport
         self.config = config
         self.calibration = config.calibration
@@ -309,6 +317,9 @@ class BridgeCore:
         self._stamp_clock = stamp_clock if stamp_clock is not None else time.time_ns
         self._clock = clock if clock is not None else transport._clock
         self.want_enabled = auto_enable
+        #: Torque and glove commands reach the device only while active (the managed node's
+        #: active state; see activate()).
+        self.active = active
         self.command_timeout_s = float(command_timeout_s)
         self.ack_timeout_s = float(ack_timeout_s)
         self.max_state_age_s = float(max_state_age_s)
@@ -352,6 +363,7 @@ class BridgeCore:
             "commands_sent": 0,
             "commands_withheld_stale": 0,
             "commands_withheld_estop": 0,
+            "commands_withheld_inactive": 0,
             "commands_unmatched": 0,
             "commands_rejected": 0,
             "ticks_on_time": 0,
@@ -742,6 +754,9 @@ class BridgeCore:
                     answers_stamp_ns = None
                 else:
                     self._window["loop"].append(now - read_at)
+            if not self.active:
+                self.counters["commands_withheld_inactive"] += 1
+                return False
             if self.host_estop:
                 self.counters["commands_withheld_estop"] += 1
                 return False
@@ -771,6 +786,8 @@ class BridgeCore:
         if at_ns is not None and (isinstance(at_ns, bool) or not isinstance(at_ns, int | np.integer) or at_ns < 0):
             raise BridgeError(f"glove command time must be a non-negative integer of ns, got {at_ns!r}")
         with self._lock:
+            if not self.active:
+                return  # no actuator moves outside the active state
             if at_ns is None or at_ns == 0 or at_ns <= self._stamp_clock():
                 self._send_glove(bool(closed))
             else:
@@ -821,6 +838,40 @@ class BridgeCore:
             self.want_enabled = False
             self._requests.pop("enable", None)
             return self._request("disable", p.Disable())
+
+    # -- managed life cycle (the node's lifecycle transitions) -------------------------------
+    def device_ready(self) -> str | None:
+        """None when the device can be activated: the port open, the device's version and
+        control period compatible, every parameter acknowledged. Else the reason, for a
+        configure transition that fails."""
+        with self._lock:
+            if not self.transport.is_open:
+                return f"port {self.transport.port} not open ({self.transport.last_error or 'not opened'})"
+            if self.incompatible:
+                return f"incompatible device: {self.incompatible}"
+            if self.config_failed:
+                return f"device configuration failed: {self.config_failed}"
+            if self.firmware is None:
+                return f"no FIRMWARE_VERSION from the device on {self.transport.port}"
+            if not self.configured:
+                return "the device has not acknowledged every parameter"
+            return None
+
+    def activate(self) -> Request | str:
+        """The active state: commands reach the device, and it is enabled now and again after
+        a watchdog trip while commands stream (the enable rules above). Returns enable()'s."""
+        with self._lock:
+            self.active = True
+            return self.enable()
+
+    def deactivate(self) -> Request:
+        """Leave the active state: commands and glove switches are withheld and DISABLE is
+        sent. Even unacknowledged, the device is limp within its watchdog period, since no
+        torque command feeds the watchdog any more."""
+        with self._lock:
+            self.active = False
+            self._glove_schedule.clear()
+            return self.disable()
 
     # -- health -------------------------------------------------------------------------------
     def _window_reset(self, now: float) -> None:

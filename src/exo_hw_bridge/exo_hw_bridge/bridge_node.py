@@ -12,8 +12,17 @@ Interfaces (docs/interfaces.md; behaviour in README.md "Bridge node" and bridge_
   sub  /exo/glove/command    exo_msgs/GloveCommand    OPEN/CLOSE -> GLOVE_CMD at its stamp
   sub  /exo/estop            std_msgs/Bool            true -> device ESTOP (latched)
   srv  /exo/bridge/reset     std_srvs/Trigger         ESTOP_RESET: release the e-stop latch
-  srv  /exo/bridge/enable    std_srvs/Trigger         allow / request motor enable
-  srv  /exo/bridge/disable   std_srvs/Trigger         DISABLE, no automatic enable until enable
+  lifecycle (lifecycle_msgs, /serial_bridge/change_state, `ros2 lifecycle set`):
+    configure   open the port and check the device: FIRMWARE_VERSION compatible, every
+                parameter acknowledged within configure_timeout_s; else the transition
+                fails, the port is closed again and the reason is logged
+    activate    commands reach the device; ENABLE (acknowledged, or the transition fails),
+                and again after a device watchdog trip while commands stream; with an
+                e-stop latched the motors stay off until /exo/bridge/reset
+    deactivate  commands withheld, DISABLE: the device is limp within its watchdog period
+    cleanup     close the port;  shutdown: deactivate and close, from any state
+  With autostart (parameter) the node configures itself, retrying every
+  reconnect_interval_s until a device answers, then activates.
 
 Threads: a reader thread blocks on the serial port (transport.wait_readable) and publishes
 each joint state as soon as it is decoded (a timer-polled reader would add up to one timer
@@ -38,7 +47,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.executors import ExternalShutdownException
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool
@@ -62,8 +71,10 @@ from exo_msgs.msg import GloveCommand, GloveState, JointCommand
 from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
 from exo_planning.spinning import shutdown_race, sigint_through_rclpy
 
-#: How long a service waits for the device's ACK, s.
+#: How long a service or a transition waits for the device's ACK, s.
 SERVICE_ACK_TIMEOUT_S = 1.0
+#: How often a transition waiting for the device looks again, s.
+READY_POLL_S = 0.01
 #: Reader thread: longest wait for input before the timers (acks, enable, glove) run, s.
 READER_WAIT_S = 0.005
 #: /joint_states: only the newest state is worth anything to a controller (a command computed
@@ -73,6 +84,19 @@ LATEST_STATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliabil
 #: /exo/joint_commands: only the newest command is written (an older one is already superseded);
 #: best effort, which matches a reliable or a best-effort controller.
 LATEST_COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
+#: The node's duration parameters, s, all read-only: (name, default, description, lowest,
+#: highest). None: bridge.yaml's link section gives the default.
+# fmt: off
+DURATION_PARAMETERS = (
+    ("stale_timeout_s", None, "host watchdog: no joint state for this long = stale", 0.001, 10.0),
+    ("reconnect_interval_s", None, "time between re-open attempts of a lost port", 0.01, 60.0),
+    ("configure_timeout_s", 2.0, "configure: time an open port has to show a compatible, configured device", 0.05, 60.0),
+    ("command_timeout_s", 0.1, "a command stream counts as live this long after the last JointCommand", 0.001, 10.0),
+    ("ack_timeout_s", 0.05, "resend an acknowledged command after this long without ACK", 0.001, 10.0),
+    ("max_state_age_s", 0.1, "joint states older than this when read (a backlog after a stall) are dropped", 0.001, 10.0),
+    ("diagnostics_period_s", 1.0, "/diagnostics period", 0.01, 60.0),
+)
+# fmt: on
 _LEVELS = {LEVEL_OK: DiagnosticStatus.OK, LEVEL_WARN: DiagnosticStatus.WARN, LEVEL_ERROR: DiagnosticStatus.ERROR}
 
 
@@ -89,7 +113,7 @@ def glove_msg_state(requested: bool, output: bool) -> int:
     return GloveState.CLOSING if requested else GloveState.OPEN
 
 
-class SerialBridge(Node):
+class SerialBridge(LifecycleNode):
     def __init__(self):
         super().__init__("serial_bridge")
         d = ParameterDescriptor
@@ -114,62 +138,25 @@ class SerialBridge(Node):
                 integer_range=[IntegerRange(from_value=1200, to_value=12_000_000, step=1)],
             ),
         )
-        seconds = lambda low, high: [FloatingPointRange(from_value=low, to_value=high)]  # noqa: E731
         self.declare_parameter(
-            "stale_timeout_s",
-            link.stale_timeout_s,
+            "autostart",
+            False,
             d(
-                description="host watchdog: no joint state for this long = stale, s",
+                description="configure (retrying until a device answers) and activate without a lifecycle manager",
                 read_only=True,
-                floating_point_range=seconds(0.001, 10.0),
             ),
         )
-        self.declare_parameter(
-            "reconnect_interval_s",
-            link.reconnect_interval_s,
-            d(
-                description="time between re-open attempts of a lost port, s",
-                read_only=True,
-                floating_point_range=seconds(0.01, 60.0),
-            ),
-        )
-        self.declare_parameter(
-            "auto_enable",
-            True,
-            d(description="enable the motors when torque commands stream (else only via /exo/bridge/enable)"),
-        )
-        self.declare_parameter(
-            "command_timeout_s",
-            0.1,
-            d(
-                description="a command stream counts as live this long after the last JointCommand, s",
-                read_only=True,
-                floating_point_range=seconds(0.001, 10.0),
-            ),
-        )
-        self.declare_parameter(
-            "ack_timeout_s",
-            0.05,
-            d(
-                description="resend an acknowledged command after this long without ACK, s",
-                read_only=True,
-                floating_point_range=seconds(0.001, 10.0),
-            ),
-        )
-        self.declare_parameter(
-            "max_state_age_s",
-            0.1,
-            d(
-                description="joint states older than this when read (a backlog after a stall) are dropped, s",
-                read_only=True,
-                floating_point_range=seconds(0.001, 10.0),
-            ),
-        )
-        self.declare_parameter(
-            "diagnostics_period_s",
-            1.0,
-            d(description="/diagnostics period, s", read_only=True, floating_point_range=seconds(0.01, 60.0)),
-        )
+        from_link = {"stale_timeout_s": link.stale_timeout_s, "reconnect_interval_s": link.reconnect_interval_s}
+        for name, default, description, low, high in DURATION_PARAMETERS:
+            self.declare_parameter(
+                name,
+                float(from_link[name] if default is None else default),
+                d(
+                    description=f"{description}, s",
+                    read_only=True,
+                    floating_point_range=[FloatingPointRange(from_value=low, to_value=high)],
+                ),
+            )
         port = self.get_parameter("port").value or link.port
         self._port = port
         transport = SerialTransport(
@@ -182,12 +169,13 @@ class SerialBridge(Node):
             transport,
             config,
             stamp_clock=lambda: self.get_clock().now().nanoseconds,
-            auto_enable=bool(self.get_parameter("auto_enable").value),
+            auto_enable=False,
+            active=False,
             command_timeout_s=float(self.get_parameter("command_timeout_s").value),
             ack_timeout_s=float(self.get_parameter("ack_timeout_s").value),
             max_state_age_s=float(self.get_parameter("max_state_age_s").value),
         )
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._configure_timeout_s = float(self.get_parameter("configure_timeout_s").value)
 
         self._state_pub = self.create_publisher(JointState, "joint_states", LATEST_STATE_QOS)
         self._glove_pub = self.create_publisher(GloveState, "exo/glove/state", 10)
@@ -203,25 +191,136 @@ class SerialBridge(Node):
         self.create_subscription(GloveCommand, "exo/glove/command", self._on_glove, 10)
         self._estop_topic = self.create_subscription(Bool, "exo/estop", self._on_estop, 10).topic_name
         self.create_service(Trigger, "exo/bridge/reset", self._on_reset)
-        self.create_service(Trigger, "exo/bridge/enable", self._on_enable)
-        self.create_service(Trigger, "exo/bridge/disable", self._on_disable)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(
             float(self.get_parameter("diagnostics_period_s").value), self._publish_diagnostics, clock=steady
         )
         self._state_msg = JointState(name=list(ACTUATED_JOINTS))
 
-        opened = self._core.start()
-        self.get_logger().info(
-            f"serial bridge on {port} ({'open' if opened else 'not there yet: retrying'}), "
-            f"stale after {transport.stale_timeout_s * 1e3:.0f} ms, auto_enable {self._core.want_enabled}"
-        )
         self.failure: Exception | None = None  # set if the reader thread died
         self.reader_max_gap_s = 0.0  # longest time between two passes of the reader thread, s
         self._window_gap_s = 0.0  # the same since the previous /diagnostics, s
         self._stop = threading.Event()
+        self._reader: threading.Thread | None = None
+        self._lifecycle = "unconfigured"
+        autostart = bool(self.get_parameter("autostart").value)
+        self.get_logger().info(
+            f"serial bridge for {port}, stale after {transport.stale_timeout_s * 1e3:.0f} ms; "
+            + ("autostart: configuring" if autostart else "unconfigured: waiting for configure")
+        )
+        self._autostart_timer = None
+        self._last_failure = None
+        if autostart:
+            self._autostart_timer = self.create_timer(
+                float(self.get_parameter("reconnect_interval_s").value), self._autostart, clock=steady
+            )
+            self._autostart()
+
+    # --- the managed life cycle -------------------------------------------------------------
+    def _autostart(self) -> None:
+        """Configure, and on success activate: retried by the timer until both succeeded."""
+        if self._lifecycle == "unconfigured":
+            self.trigger_configure()
+        if self._lifecycle == "inactive":
+            self.trigger_activate()
+        if self._lifecycle == "active" and self._autostart_timer is not None:
+            self._autostart_timer.cancel()
+
+    def _start_reader(self) -> None:
+        self._stop.clear()
         self._reader = threading.Thread(target=self._read_loop, name="serial_reader", daemon=True)
         self._reader.start()
+
+    def _stop_reader(self) -> None:
+        self._stop.set()
+        if self._reader is not None and self._reader.is_alive() and self._reader is not threading.current_thread():
+            self._reader.join(timeout=1.0)
+        self._reader = None
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        if not self._core.start():
+            return self._configure_failed(f"cannot open {self._port}: {self._core.transport.last_error}")
+        self._start_reader()  # it reads the version and acknowledges the parameters
+        deadline = time.monotonic() + self._configure_timeout_s
+        while (reason := self._core.device_ready()) is not None and time.monotonic() < deadline:
+            time.sleep(READY_POLL_S)
+        if reason is not None:
+            return self._configure_failed(f"{reason} within {self._configure_timeout_s} s")
+        fw = self._core.firmware
+        self._lifecycle = "inactive"
+        self.get_logger().info(
+            f"configured: device on {self._port}, firmware {fw.major}.{fw.minor}.{fw.patch}; motors off until activate"
+        )
+        return TransitionCallbackReturn.SUCCESS
+
+    def _configure_failed(self, reason: str) -> TransitionCallbackReturn:
+        self._stop_reader()
+        self._core.close()
+        if self._autostart_timer is None:
+            self.get_logger().error(f"configure failed: {reason}")
+        elif reason != self._last_failure:  # retried every reconnect_interval_s: said once
+            self.get_logger().warning(f"configure failed: {reason}; retrying")
+        self._last_failure = reason
+        return TransitionCallbackReturn.FAILURE
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        request = self._core.activate()
+        if isinstance(request, str) and self._core.host_estop:
+            # Active all the same: the latch keeps the motors off until /exo/bridge/reset,
+            # and then they are enabled by the rules, as after any e-stop.
+            self._lifecycle = "active"
+            self.get_logger().warning(f"active, but the motors stay off: {request}")
+            return TransitionCallbackReturn.SUCCESS
+        answer = self._answer(request, Trigger.Response(), "enable")
+        if not answer.success:
+            self._core.deactivate()
+            self.get_logger().error(f"activate failed: {answer.message}")
+            return TransitionCallbackReturn.FAILURE
+        self._lifecycle = "active"
+        self.get_logger().info("active: motors enabled while torque commands stream")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._limp()
+        self._lifecycle = "inactive"
+        return TransitionCallbackReturn.SUCCESS
+
+    def _limp(self) -> None:
+        """Withhold every command and send DISABLE; the device watchdog makes it limp anyway."""
+        answer = self._answer(self._core.deactivate(), Trigger.Response(), "disable")
+        if answer.success:
+            self.get_logger().info("inactive: motors disabled, commands withheld")
+        else:
+            self.get_logger().error(
+                f"{answer.message}; no torque command is sent, so the device's watchdog "
+                f"({self._core.config.device.watchdog_timeout_ms} ms) takes the motors off"
+            )
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._stop_reader()
+        self._core.close()
+        self._lifecycle = "unconfigured"
+        self.get_logger().info(f"unconfigured: {self._port} closed")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.release_device()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.release_device()
+        return TransitionCallbackReturn.SUCCESS
+
+    def release_device(self) -> None:
+        """Limp (if active) and closed: the end of any life cycle."""
+        if self._lifecycle == "active":
+            if self._reader is not None and self._reader.is_alive():
+                self._limp()
+            else:  # nothing reads the ACK any more (the context is gone): DISABLE is sent once
+                self._core.deactivate()
+        self._stop_reader()
+        self._core.close()
+        self._lifecycle = "unconfigured"
 
     # --- the reader thread ----------------------------------------------------------------
     def _read_loop(self):
@@ -317,30 +416,12 @@ class SerialBridge(Node):
         self.get_logger().info("e-stop reset requested")
         return self._answer(self._core.reset_estop(), response, "e-stop reset")
 
-    def _on_enable(self, request, response):
-        return self._answer(self._core.enable(), response, "enable")
-
-    def _on_disable(self, request, response):
-        return self._answer(self._core.disable(), response, "disable")
-
-    def _on_set_parameters(self, params):
-        from rcl_interfaces.msg import SetParametersResult
-
-        for prm in params:
-            if prm.name == "auto_enable":
-                if not isinstance(prm.value, bool):
-                    return SetParametersResult(successful=False, reason="auto_enable must be true or false")
-                if prm.value:
-                    self._core.enable()
-                else:
-                    self._core.disable()
-        return SetParametersResult(successful=True)
-
     # --- diagnostics ----------------------------------------------------------------------
     def _publish_diagnostics(self):
         level, message, values = self._core.diagnostics()
         values["reader_max_gap_ms"] = f"{self.reader_max_gap_s * 1e3:.1f}"
         values["reader_window_max_gap_ms"] = f"{self._window_gap_s * 1e3:.1f}"
+        values["lifecycle_state"] = self._lifecycle
         self._window_gap_s = 0.0
         status = DiagnosticStatus(name=BRIDGE_STATUS_NAME, hardware_id=self._port)
         status.level = _LEVELS[level]
@@ -351,10 +432,7 @@ class SerialBridge(Node):
         self._diag_pub.publish(array)
 
     def destroy_node(self):
-        self._stop.set()
-        if self._reader.is_alive():
-            self._reader.join(timeout=1.0)
-        self._core.close()
+        self.release_device()
         return super().destroy_node()
 
 

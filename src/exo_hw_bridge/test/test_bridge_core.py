@@ -350,6 +350,49 @@ def test_auto_enable_only_while_commands_stream(rig):
         r.close()
 
 
+def test_outside_the_active_state_no_command_reaches_the_device():
+    """The managed node's states: inactive withholds torque and glove commands whatever
+    streams; activate enables and applies; deactivate disables and withholds again."""
+    r = Rig(auto_enable=False, active=False)
+    try:
+        r.step(5)
+        assert r.core.device_ready() is None  # configured and compatible: configure succeeds
+        r.stream(20)
+        r.core.command_glove(True)
+        r.sync()
+        assert r.device.core.mode == p.Mode.DISABLED and r.device.core.applied == [0, 0, 0]
+        assert r.core.counters["commands_sent"] == 0 and r.core.counters["commands_withheld_inactive"] == 20
+        assert r.core.glove_desired is None
+        assert r.core.activate().wait(0) is False  # ENABLE sent now, acknowledged on the next sync
+        r.stream(3)
+        assert r.device.core.mode == p.Mode.ENABLED and r.device.core.applied == counts([1.0, -2.0, 0.5])
+        r.core.deactivate()
+        r.sync()
+        assert r.device.core.mode == p.Mode.DISABLED and r.device.core.applied == [0, 0, 0]
+        sent = r.core.counters["commands_sent"]
+        r.stream(5)
+        assert r.core.counters["commands_sent"] == sent and r.device.core.mode == p.Mode.DISABLED
+    finally:
+        r.close()
+
+
+def test_device_ready_names_what_a_configure_waits_for():
+    r = Rig(auto_enable=False, active=False)
+    try:
+        r.step(5)
+        assert r.core.device_ready() is None
+        r.core.close()
+        assert r.core.device_ready().startswith("port ")
+    finally:
+        r.close()
+    other = Rig(device_period_us=4000, auto_enable=False, active=False)
+    try:
+        other.step(5)
+        assert other.core.device_ready() == "incompatible device: control period 4000 us, bridge.yaml expects 2000 us"
+    finally:
+        other.close()
+
+
 def test_stale_device_withholds_torque_and_its_watchdog_trips(rig):
     """No state for > 20 ms: commands are withheld, the device's 50 ms watchdog takes the
     motors off; when states and commands resume, the device is enabled again."""
