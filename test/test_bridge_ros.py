@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import os
+import select
 import signal
 import sys
 import time
@@ -281,7 +282,11 @@ def test_joint_states_flow_and_commands_are_applied(ros_node, system):
     # A diagnostics window in which commands answered states (a window in which this process
     # sent none, descheduled on a loaded machine, reports the delay as empty).
     values = w.diag_where(lambda v: v.get("command_delay_periods_mean", "") != "", 10.0, "a command delay")[3]
-    assert float(values["joint_state_rate_hz"]) > 0.6 / PERIOD_S
+    # The state rate over the windows of the 1.5 s above, not one window: a window is
+    # DIAG_PERIOD_S (0.2 s) long, and a reader pass delayed across its end moves its states
+    # into the next one (a quiet fresh-clone run, fc51, saw 76 Hz in one window).
+    rates = [float(d[3]["joint_state_rate_hz"]) for d in w.diags if t <= d[0] <= t + 1.5]
+    assert len(rates) >= 3 and np.mean(rates) > 0.6 / PERIOD_S, rates
     assert values["rtt_ms_mean"] != "" and float(values["rtt_ms_mean"]) < 50.0
     assert float(values["command_delay_periods_mean"]) >= 1.0
     # The reader thread waits at most 5 ms per pass: its longest gap is at least one wait
@@ -305,6 +310,9 @@ def test_garbage_on_the_line_is_counted_and_ignored(ros_node, system):
             # 19 bytes of noise ending in the frame delimiter 0x00: one invalid frame, so one
             # error, whenever it lands (a burst without it merges with the next real frame,
             # and two bursts in one gap between the bridge's frames made one error).
+            # The pty's buffer toward the device can be full while the device process is
+            # descheduled (EAGAIN once in six runs here): wait until it takes bytes again.
+            assert select.select([], [fd], [], 10.0)[1], "the port took no bytes for 10 s\n" + system.outputs()
             os.write(fd, rng.integers(1, 256, 19, dtype=np.uint8).tobytes() + b"\x00")
             bursts += 1
             w.spin_for(0.02)
