@@ -123,10 +123,6 @@ def efforts(states) -> np.ndarray:
     return np.array([m.effort for m in states]).reshape(-1, 3)
 
 
-def stamp_ns(msg) -> int:
-    return msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
-
-
 @pytest.fixture
 def driver(ros_node, rig):
     return Driver(ros_node, rig)
@@ -160,6 +156,7 @@ def test_activate_applies_the_commands(driver):
 
 
 def test_deactivate_makes_the_device_limp_within_one_watchdog_period(driver):
+    from exo_hw_bridge.bridge_node import stamp_ns
     from exo_hw_bridge.calibration import load_bridge_config
 
     watchdog_ns = load_bridge_config().device.watchdog_timeout_ms * 10**6
@@ -167,7 +164,7 @@ def test_deactivate_makes_the_device_limp_within_one_watchdog_period(driver):
     assert driver.transition("deactivate"), driver.outputs()
     assert driver.state() == "inactive"
     window = driver.observe()
-    late = [m for m in window if stamp_ns(m) > requested_ns + watchdog_ns]
+    late = [m for m in window if stamp_ns(m.header.stamp) > requested_ns + watchdog_ns]
     assert late, "no joint state after deactivate"
     assert np.all(efforts(late) == 0.0), "torque applied one watchdog period after deactivate"
 

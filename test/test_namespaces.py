@@ -71,6 +71,7 @@ def test_each_stack_completes_its_task_under_its_namespace(two_stacks, namespace
 @pytest.mark.parametrize("namespace, task", [(s[0], s[1]) for s in STACKS])
 def test_no_message_crosses_between_the_stacks(two_stacks, namespace, task):
     from exo_bringup.bag import read_messages, stamp_s
+    from exo_planning.stamps import stamp_to_seconds
 
     tmp, _ = two_stacks
     ns = f"/{namespace}"
@@ -82,7 +83,7 @@ def test_no_message_crosses_between_the_stacks(two_stacks, namespace, task):
     assert {m.task for m in by_topic[f"{ns}/exo/task/status"]} - {""} == {task}
     # One simulator's clock: sim time never goes back, and once stepping (after the start
     # service; before it the paused simulator repeats time 0) moves at every tick.
-    clock = np.array([m.clock.sec + 1e-9 * m.clock.nanosec for m in by_topic[f"{ns}/clock"]])
+    clock = np.array([stamp_to_seconds(m.clock) for m in by_topic[f"{ns}/clock"]])
     assert np.all(np.diff(clock) >= 0.0), "the clock stepped backwards: two simulators' ticks are interleaved"
     assert np.all(np.diff(clock[clock > 0.0]) > 0.0), "a tick repeated: two simulators' ticks are interleaved"
     # Every command answers a state of this stack's own plant (its stamp is that state's).

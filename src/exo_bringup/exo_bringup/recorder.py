@@ -79,16 +79,17 @@ COMPRESSIONS = ("lz4", "zstd", "none")
 FLUSH_PERIOD_S = 0.5
 
 
-def rosbag2_log_time_ns(received_ns: int, clock_now_ns: int, use_sim_time: bool) -> int:
+def rosbag2_log_time_ns(received_ns: int, clock_now_ns, use_sim_time: bool) -> int:
     """A message's log time, ns, as rosbag2's recorder (Jazzy) gives it.
 
     Wall time: the middleware's reception time (MessageInfo.received_timestamp), so that a
     recorder whose callbacks lag still logs when each message arrived. With use_sim_time:
     the recorder's clock at the callback (sim time has no reception stamp). A middleware
     that gives no reception time (0) gets the clock too. The publish time is the source
-    timestamp in either case (ThreadedBagWriter.enqueue's publish_time_ns)."""
+    timestamp in either case (ThreadedBagWriter.enqueue's publish_time_ns). clock_now_ns: a
+    callable returning the clock's time, ns, read only when it is the log time."""
     if use_sim_time or received_ns <= 0:
-        return int(clock_now_ns)
+        return int(clock_now_ns())
     return int(received_ns)
 
 

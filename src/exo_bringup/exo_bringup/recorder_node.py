@@ -252,12 +252,16 @@ class Recorder(Node):
     def _create_raw_subscription(self, msg_class, topic: str, entry: _Subscribed):
         clock = self.get_clock()
         use_sim_time = bool(self.get_parameter("use_sim_time").value)
+
+        def clock_ns() -> int:
+            return clock.now().nanoseconds
+
         enqueue = self._writer.enqueue
         observe = self._gaps.observe
         channel_id = entry.channel_id
 
         def on_message(data, info):
-            log_ns = rosbag2_log_time_ns(info.get("received_timestamp", 0), clock.now().nanoseconds, use_sim_time)
+            log_ns = rosbag2_log_time_ns(info.get("received_timestamp", 0), clock_ns, use_sim_time)
             seq = info.get("publication_sequence_number")
             gap = observe(channel_id, seq)
             if gap and entry.single_publisher:

@@ -426,6 +426,10 @@ def test_log_time_is_the_reception_time_or_sim_time_as_in_rosbag2():
     # rosbag2_transport's recorder (Jazzy): received_timestamp of the message info on wall
     # time, the node clock with use_sim_time; the clock when the middleware gave no stamp.
     received, callback_clock = 1_700_000_000_000_000_000, 1_700_000_000_004_000_000
-    assert rosbag2_log_time_ns(received, callback_clock, use_sim_time=False) == received
-    assert rosbag2_log_time_ns(received, 12_000_000, use_sim_time=True) == 12_000_000
-    assert rosbag2_log_time_ns(0, callback_clock, use_sim_time=False) == callback_clock
+
+    def unread():
+        raise AssertionError("the clock is read although the reception time is the log time")
+
+    assert rosbag2_log_time_ns(received, unread, use_sim_time=False) == received
+    assert rosbag2_log_time_ns(received, lambda: 12_000_000, use_sim_time=True) == 12_000_000
+    assert rosbag2_log_time_ns(0, lambda: callback_clock, use_sim_time=False) == callback_clock
