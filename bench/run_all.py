@@ -1,5 +1,5 @@
 """Runs every benchmark in order (the `make bench` target): pingpong, lockstep, realtime, offline,
-controller and plant step, recorder, startup. Lockstep and real time run with two processes and
+controller and plant step, recorder, startup, trajectory admission. Lockstep and real time run with two processes and
 composed (--both), with the recorder beside them; every result records the load average.
 
 Each is a child process so one failure does not stop the rest; results are in bench/results/.
@@ -28,6 +28,7 @@ def plan(quick: bool) -> list:
             ["plant_step.py", "--rounds", "3"],
             ["recorder.py", "--duration", "3"],
             ["startup.py"],
+            ["trajectory_admission.py", "--calls", "100"],
         ]
     return [
         ["pingpong.py"],
@@ -38,6 +39,7 @@ def plan(quick: bool) -> list:
         ["plant_step.py"],
         ["recorder.py"],
         ["startup.py"],
+        ["trajectory_admission.py"],
     ]
 
 

@@ -17,6 +17,7 @@ import copy
 import math
 import signal
 import subprocess
+import sys
 import time
 
 import numpy as np
@@ -613,11 +614,13 @@ def _trajectory(points, stamp_ns=0):
 
 def test_trajectories_the_arm_cannot_follow_are_refused_and_change_nothing(ros_node, tmp_path):
     """A step (two points 10 ms apart, and one point far from the reference), a point outside
-    the range, an acceleration over robot.yaml's limit, 10,000 and 100,000 points: each is
-    refused with its reason and the controller's answers stay those of a controller that
-    received none of them; a trajectory the arm can follow is accepted. Size is checked
-    before parsing, so no message costs the controller more than a few ms of CPU."""
+    the range, an acceleration over robot.yaml's limit, one point over the most a message may
+    hold, 10,000 and 100,000 points: each is refused with its reason and the controller's
+    answers stay those of a controller that received none of them; a trajectory the arm can
+    follow, of the most points a message may hold, is accepted. Size is checked before
+    parsing, so no message costs the controller more than about a millisecond of CPU."""
 
+    from exo_planning.admission import MAX_TRAJECTORY_POINTS
     from exo_planning.robot_model import load_robot_model
 
     model = load_robot_model()
@@ -641,6 +644,10 @@ def test_trajectories_the_arm_cannot_follow_are_refused_and_change_nothing(ros_n
                 _trajectory([(0.0, hold), (0.2, hold + np.array([0.1, 0.0, 0.0]))]),
                 "acceleration of",
             ),
+            "one point too many": (
+                _trajectory([(0.5 * k, hold) for k in range(MAX_TRAJECTORY_POINTS + 1)]),
+                f"> {MAX_TRAJECTORY_POINTS} per message",
+            ),
             "10,000 points": (_trajectory([(0.001 * k, hold) for k in range(10_000)]), "bytes serialized"),
             "100,000 points": (_trajectory([(0.001 * k, hold) for k in range(100_000)]), "bytes serialized"),
         }
@@ -652,16 +659,22 @@ def test_trajectories_the_arm_cannot_follow_are_refused_and_change_nothing(ros_n
         log = proc.output()
         for what, (_, reason) in refused.items():
             assert reason in log, f"{what}: no refusal naming '{reason}'\n{log}"
-        # A motion the arm can follow, starting at the reference: accepted.
-        smooth = _trajectory([(0.0, hold), (2.0, hold + np.array([0.1, -0.1, 0.1]))])
+        # A motion the arm can follow, starting at the reference, of the most points a message
+        # may hold (rest at each, 0.2 s apart): accepted.
+        steps = np.linspace(0.0, 1.0, MAX_TRAJECTORY_POINTS)[:, None] * np.array([0.1, -0.1, 0.1])
+        smooth = _trajectory([(0.2 * k, hold + step) for k, step in enumerate(steps)])
         plant.trajectory_pub.publish(smooth)
         plant.exchange(*state_at(script.k)[:1], *state_at(script.k)[1:])
         accepted = lambda: diagnostics and int(diagnostics[-1]["trajectories_accepted"]) == 1  # noqa: E731
         assert spin_until(ros_node, accepted, 10.0), f"{diagnostics[-1:]}\n{proc.output()}"
-        # One message's cost to the loop, in CPU time (a loaded machine's preemption is not the
-        # message's): before the size check a 100,000-point message stalled the controller for
-        # 2.09 s. A checked message of a few points costs 0.5-1.2 ms here (docs/benchmarks.md);
-        # 5 ms bounds it with room for a loaded machine and fails on any parse of a large one.
-        assert float(diagnostics[-1]["trajectory_cpu_max_ms"]) <= 5.0, diagnostics[-1]
+        # One message's cost, in CPU time (a loaded machine's preemption is not the message's):
+        # before the size check a 100,000-point message stalled the controller for 2.09 s. The
+        # largest admitted message costs 0.45 ms of CPU here repeated and up to 1.5 ms as a single
+        # cold message (docs/benchmarks.md, "Trajectory admission"), and the node handles it after
+        # a cycle's command, in the idle part of the period. 3 ms bounds it with room for a loaded machine (the same call's CPU time varied
+        # 2x between runs here beside another suite) and fails on any parse of a message over
+        # the bound (64 points: 1.8 ms, 10,000: 170 ms).
+        print(f"worst /exo/trajectory message: {diagnostics[-1]['trajectory_cpu_max_ms']} ms of CPU", file=sys.stderr)
+        assert float(diagnostics[-1]["trajectory_cpu_max_ms"]) <= 3.0, diagnostics[-1]
     finally:
         stop_all([proc])

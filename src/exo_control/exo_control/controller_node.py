@@ -73,6 +73,27 @@ GAIN_PARAMETERS = {"k1": "k1", "k2": "k2", "rho": "rho", "lambda": "lam"}
 TRACKING_HISTORY = 100
 
 
+def admit_trajectory(data: bytes, model, reference_at):
+    """(segment, start_now) of a serialized trajectory_msgs/JointTrajectory the arm can follow,
+    or ValueError with the reason (exo_planning.admission): its size before anything is
+    deserialized, then its points, then the spline against robot.yaml's limits and, when
+    reference_at(segment, start_now) gives the reference position in force at its start
+    (rad, (3,)), its first point against that. reference_at None: no reference yet."""
+    refusal = size_refusal(serialized_bytes=len(data))
+    if refusal:
+        raise ValueError(refusal)
+    msg = deserialize_message(data, JointTrajectory)
+    refusal = size_refusal(points=len(msg.points))
+    if refusal:
+        raise ValueError(refusal)
+    segment, start_now = segment_from_trajectory_msg(msg, ACTUATED_JOINTS)
+    reference = None if reference_at is None else reference_at(segment, start_now)
+    refusal = segment_refusal(segment, model, ACTUATED_JOINTS, reference)
+    if refusal:
+        raise ValueError(refusal)
+    return segment, start_now
+
+
 class JointControllerNode(Node):
     def __init__(self):
         super().__init__("joint_controller")
@@ -132,6 +153,9 @@ class JointControllerNode(Node):
         )
         self._reference = None  # ReferenceQueue, made at the first state (needs the pose)
         self._pending_segments = []
+        # Serialized /exo/trajectory messages received while the loop runs, admitted after the
+        # next cycle's command is out (_admit_received).
+        self._received_trajectories = []
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self._index = None  # joint order of the incoming JointState
@@ -245,6 +269,8 @@ class JointControllerNode(Node):
         stats["max_cycle_s"] = max(stats["max_cycle_s"], cycle)
         if cycle > self._controller.sampling_time_s:
             stats["late_cycles"] += 1
+        if self._received_trajectories:
+            self._admit_received()
 
     def _publish(self, stamp, out, cycle: bool = False) -> None:
         """The command and the ControllerState of `out`; every statistics_decimation-th cycle,
@@ -320,6 +346,8 @@ class JointControllerNode(Node):
         return self._last_stamp + (time.monotonic() - self._last_arrival)
 
     def _check_watchdog(self):
+        if self._received_trajectories and self._loop_idle():
+            self._admit_received()
         now = self._state_time_now()
         if now is None:
             return
@@ -330,22 +358,40 @@ class JointControllerNode(Node):
 
     # --- references -----------------------------------------------------------------------
     def _on_trajectory(self, data: bytes):
-        """A /exo/trajectory message (serialized): admitted (exo_planning.admission) and
-        queued, or refused with the reason; the CPU time it took is in /diagnostics."""
-        started = time.thread_time()
-        try:
-            segment, start_now = self._admit(data)
-        except (TrajectoryError, ReferenceQueueError, ValueError) as exc:
+        """A /exo/trajectory message (serialized). While states stream it waits for the next
+        cycle's command to be published, so that its parse and admission fall in the idle
+        part of a period, never between a state's arrival and its answer; with no state for
+        two periods (no loop running) it is admitted at once. Segments are sent ahead of their
+        start (the sequencer's lookahead_s), so one period of waiting changes no reference.
+        A message left waiting when the states stop is admitted by the watchdog's timer."""
+        self._received_trajectories.append(data)
+        if self._loop_idle():
+            self._admit_received()
+
+    def _loop_idle(self) -> bool:
+        """No state for two control periods (or none yet): no cycle waits on this thread."""
+        idle_after_s = 2.0 * self._controller.sampling_time_s
+        return self._last_arrival is None or time.monotonic() - self._last_arrival > idle_after_s
+
+    def _admit_received(self) -> None:
+        """Admit (exo_planning.admission) and queue each received trajectory, or refuse it
+        with the reason; the CPU time each took is in /diagnostics."""
+        while self._received_trajectories:
+            data = self._received_trajectories.pop(0)
+            started = time.thread_time()
+            try:
+                segment, start_now = self._admit(data)
+            except (TrajectoryError, ReferenceQueueError, ValueError) as exc:
+                self._note_trajectory_cpu(started)
+                self._stats["trajectories_refused"] += 1
+                self.get_logger().error(f"trajectory refused: {exc}")
+                continue
             self._note_trajectory_cpu(started)
-            self._stats["trajectories_refused"] += 1
-            self.get_logger().error(f"trajectory refused: {exc}")
-            return
-        self._note_trajectory_cpu(started)
-        self._stats["trajectories_accepted"] += 1
-        if self._reference is None:
-            self._pending_segments.append((segment, start_now))
-        else:
-            self._reference.add(segment, start_now)
+            self._stats["trajectories_accepted"] += 1
+            if self._reference is None:
+                self._pending_segments.append((segment, start_now))
+            else:
+                self._reference.add(segment, start_now)
 
     def _warm_admission(self) -> None:
         """Admit (and drop) a trajectory holding the middle of the range, and refuse one that
@@ -369,22 +415,15 @@ class JointControllerNode(Node):
 
     def _admit(self, data: bytes):
         """(segment, start_now) of a serialized JointTrajectory the arm can follow; ValueError
-        with the reason otherwise (size first, before anything is deserialized)."""
-        refusal = size_refusal(serialized_bytes=len(data))
-        if refusal:
-            raise ValueError(refusal)
-        msg = deserialize_message(data, JointTrajectory)
-        refusal = size_refusal(points=len(msg.points))
-        if refusal:
-            raise ValueError(refusal)
-        segment, start_now = segment_from_trajectory_msg(msg, ACTUATED_JOINTS)
-        reference = None
-        if self._reference is not None:
-            reference = self._reference.position_at(self._last_stamp if start_now else segment.start_time_s)
-        refusal = segment_refusal(segment, self._model, ACTUATED_JOINTS, reference)
-        if refusal:
-            raise ValueError(refusal)
-        return segment, start_now
+        with the reason otherwise."""
+        reference = self._reference
+        if reference is None:
+            return admit_trajectory(data, self._model, None)
+        return admit_trajectory(
+            data,
+            self._model,
+            lambda segment, start_now: reference.position_at(self._last_stamp if start_now else segment.start_time_s),
+        )
 
     # --- modes, gains, e-stop -------------------------------------------------------------
     def _on_set_mode(self, request, response):

@@ -14,9 +14,12 @@ quintic of every interval is sampled at SAMPLES_PER_INTERVAL + 1 evenly spaced t
 knots included.
 
 Size is bounded before anything is parsed: a message over MAX_TRAJECTORY_BYTES serialized,
-or with more than MAX_TRAJECTORY_POINTS points, is refused. Both bounds keep the parse of
-an admitted message under half a millisecond of CPU (rclpy deserializes about 8 us per
-point of three joints here), so that no message delays a control cycle by more than 1 ms.
+or with more than MAX_TRAJECTORY_POINTS points, is refused. The controller parses, builds
+and checks a message on the thread that also runs its control cycle, and these bounds are
+what bounds that work: rclpy's deserialization, the spline and the checks take about 0.2 ms
+plus 15 us per point of three joints here. The controller handles a message after a cycle's
+command, in the idle part of the period (exo_control.controller_node), so that no message
+delays a cycle (docs/benchmarks.md, "Trajectory admission").
 The task sequencer checks its segments with the same function before a task starts; the
 joint controller checks every message it receives.
 """
@@ -28,12 +31,14 @@ import numpy as np
 from .robot_model import RobotModel
 
 #: Most points of one /exo/trajectory message. A task's phases are two-point quintics; a
-#: longer motion is sent as several segments, which the controller queues.
-MAX_TRAJECTORY_POINTS = 64
-#: Largest serialized /exo/trajectory message, bytes: 64 points of three joints with
-#: positions, velocities, accelerations and efforts take about 7.5 kB in CDR; twice that
+#: longer motion is sent as several segments, which the controller queues. 16 points cost
+#: 0.45 ms of the controller's CPU here when the call repeats, up to 1.5 ms for a single
+#: message arriving cold; 64 cost 1.8 ms repeated (docs/benchmarks.md, "Trajectory admission").
+MAX_TRAJECTORY_POINTS = 16
+#: Largest serialized /exo/trajectory message, bytes: 16 points of three joints with
+#: positions, velocities, accelerations and efforts take about 2.4 kB in CDR; the rest
 #: leaves room for long joint names and a frame id.
-MAX_TRAJECTORY_BYTES = 16384
+MAX_TRAJECTORY_BYTES = 4096
 #: Evaluation times per interval between two points, for the velocity and acceleration
 #: bounds (the knots are evaluated too).
 SAMPLES_PER_INTERVAL = 32
