@@ -34,7 +34,7 @@ import numpy as np
 import pytest
 
 from exo_hw_bridge.link_verdict import BRIDGE_STATUS_NAME
-from rosutil import ROOT, Process, python_module, spin_until
+from rosutil import ROOT, Process, poll_until, python_module, spin_until
 
 pytestmark = pytest.mark.ros
 
@@ -398,6 +398,42 @@ def test_estop_round_trip(ros_node, system):
     w.spin_until(
         lambda: any(np.allclose(m.effort, APPLIED, atol=1e-12) for m in w.states_since(t)), 10.0, "torque is back"
     )
+
+
+def test_a_killed_bridge_leaves_the_arm_limp_within_the_device_watchdog(ros_node, system):
+    """The bridge is SIGKILLed while it streams torque commands: no command reaches the device
+    any more, and the device's own watchdog cuts the motors. The emulated device names the
+    tick in which its watchdog tripped, on the clock this process reads (CLOCK_MONOTONIC).
+    A new bridge then finds the device and enables it again."""
+    import re
+
+    w = Watcher(ros_node, system)
+    w.diag_where(lambda v: v.get("device_mode") == "enabled", 20.0, "enabled")
+    t = time.monotonic()
+    w.spin_until(lambda: any(np.allclose(m.effort, APPLIED, atol=1e-12) for m in w.states_since(t)), 10.0, "applied")
+    trips_before = system.device.output().count("watchdog trip in the tick due at")
+    killed = system.bridge
+    t_kill = time.monotonic()
+    killed.popen.send_signal(signal.SIGKILL)
+    killed.popen.wait(timeout=10)
+    killed.stop()
+    pattern = re.compile(r"watchdog trip in the tick due at ([0-9.]+) s .*motors (\w+), applied torque counts (\[.*\])")
+    trips = lambda: pattern.findall(system.device.output())[trips_before:] or None  # noqa: E731
+    assert poll_until(trips, 5.0), system.device.output()[-2000:]
+    due_s, motors, applied = trips()[0]
+    # The last command left before the kill and is read by the first tick after it at the
+    # latest (due within one period of the kill); the watchdog trips in the first tick more
+    # than watchdog_timeout_ms (50 ms, bridge.yaml) after that command's: 50 ms plus two
+    # periods. The due times are the device's own time line, so a late-running emulator
+    # (a loaded machine) does not move them.
+    cut_after_s = float(due_s) - t_kill
+    print(f"device watchdog cut the motors {cut_after_s * 1e3:.1f} ms after the bridge's SIGKILL", file=sys.stderr)
+    assert 0.0 < cut_after_s <= 0.050 + 2 * PERIOD_S, cut_after_s
+    assert motors == "off" and applied == "[0, 0, 0]", (motors, applied)
+    system.bridge = system.start_bridge()
+    t = time.monotonic()
+    w.spin_until(lambda: len(w.states_since(t)) > 100, 60.0, "joint states from the new bridge")
+    w.diag_where(lambda v: v.get("device_mode") == "enabled", 20.0, "enabled by the new bridge")
 
 
 def test_port_unplugged_and_plugged_back(ros_node, system):

@@ -265,6 +265,7 @@ class RealTimeRunner:
         self.ticks_enabled = self.ticks_new_command = self.watchdog_trips = 0
         self._cmd_seq_at_tick = -1
         self._watchdog_was = False
+        self.tick_due_s = 0.0  # monotonic time (s) the running tick is due at (run())
         self.noise_bursts = self.noise_bytes = self.bytes_in = self.bytes_out = 0
 
     def summary(self) -> str:
@@ -359,6 +360,14 @@ class RealTimeRunner:
         watchdog = bool(core.faults & p.Fault.WATCHDOG)  # the core's watchdog runs in its tick
         if watchdog and not self._watchdog_was:
             self.watchdog_trips += 1
+            # The tick's due time on CLOCK_MONOTONIC (one clock for every process here), so
+            # that a test can time the cut against the moment it silenced the host.
+            print(
+                f"emulated_device: watchdog trip in the tick due at {self.tick_due_s:.6f} s (monotonic): "
+                f"no command for {core.params.watchdog_timeout_ms} ms; motors "
+                f"{'enabled' if core.motors_enabled else 'off'}, applied torque counts {list(core.applied)}",
+                flush=True,
+            )
         self._watchdog_was = watchdog
         if self.noise_probability and self._rng.random() < self.noise_probability:
             self._noise_waiting += 1
@@ -387,6 +396,7 @@ class RealTimeRunner:
             for i in range(due):
                 if i < due - 1:
                     self.late_steps += 1
+                self.tick_due_s = start + (done + 1) * period
                 self._tick(overrun and i == 0)
                 done += 1
             timeout = max(0.0, min(start + (done + 1) * period - time.monotonic(), period))
