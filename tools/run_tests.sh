@@ -17,7 +17,7 @@ fi
 
 echo "== pytest (last, so that its summary is the closing line)"
 status=0
-python -m pytest -p no:cacheprovider --timeout=600 "$@" || status=$?
+python -m pytest -p no:cacheprovider --timeout=600 --durations=30 "$@" || status=$?
 if [ "$status" -eq 5 ]; then
   echo "pytest collected no tests: failing" >&2
   exit 1
