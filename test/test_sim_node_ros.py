@@ -666,7 +666,13 @@ def test_realtime_steps_on_the_wall_clock_and_counts_late_commands(ros_node, tmp
     )
     print("\n" + summary)
     assert 0.9 < slope < 1.1 and 450.0 < rate_hz < 550.0, summary
-    assert 0.9 < float(last["real_time_factor"]) < 1.1, summary
+    # The sim's own clocks over the same window. Its real_time_factor is printed, not
+    # checked: it runs from the sim's start and counts the start-up's overruns as lost time
+    # (under two burners, fc83: 121 overruns before the window, RTF 0.899, window slope 1.068).
+    own_slope = (float(last["sim_time_s"]) - float(first["sim_time_s"])) / (
+        float(last["wall_time_s"]) - float(first["wall_time_s"])
+    )
+    assert 0.9 < own_slope < 1.1, summary
     # Late commands are counted (how many depends on the machine's load: printed) and still
     # used: a command for an older state than the newest is applied if it is the newest one
     # received, so hardly any is stale.
