@@ -417,13 +417,13 @@ class JointControllerNode(Node):
         """(segment, start_now) of a serialized JointTrajectory the arm can follow; ValueError
         with the reason otherwise."""
         reference = self._reference
-        if reference is None:
-            return admit_trajectory(data, self._model, None)
-        return admit_trajectory(
-            data,
-            self._model,
-            lambda segment, start_now: reference.position_at(self._last_stamp if start_now else segment.start_time_s),
-        )
+        reference_at = None
+        if reference is not None:
+
+            def reference_at(segment, start_now):
+                return reference.position_at(self._last_stamp if start_now else segment.start_time_s)
+
+        return admit_trajectory(data, self._model, reference_at)
 
     # --- modes, gains, e-stop -------------------------------------------------------------
     def _on_set_mode(self, request, response):
