@@ -52,8 +52,17 @@ def python_module(module: str, *args) -> list:
     return [sys.executable, "-m", module, *args]
 
 
-def take_pending(node) -> int:
-    """Hand every message already received by node's subscriptions to their callbacks.
+#: Most messages take_pending hands on per subscription in one call. On a loaded machine a
+#: test process can take fewer ControllerStates per second than the 500 Hz they arrive at;
+#: a take without a bound then never returns, and nothing else its caller waits for (a
+#: service response, its predicate, its deadline) is served. 100 messages keep one call
+#: to a fraction of a second at the slowest take rate measured (docs/benchmarks.md).
+TAKE_LIMIT = 100
+
+
+def take_pending(node, limit: int = TAKE_LIMIT) -> int:
+    """Hand the messages already received by node's subscriptions to their callbacks, at most
+    limit per subscription (TAKE_LIMIT).
 
     rclpy's executor runs one callback per wait, about 0.3 ms each on this machine: a test
     process subscribed to 500 Hz topics needs a fifth of a core for that alone and falls
@@ -68,7 +77,7 @@ def take_pending(node) -> int:
     taken = 0
     for sub in list(node.subscriptions):
         message_only = sub._callback_type is Subscription.CallbackType.MessageOnly
-        while True:
+        for _ in range(limit):
             try:
                 with sub.handle:
                     taken_msg = sub.handle.take_message(sub.msg_type, sub.raw)

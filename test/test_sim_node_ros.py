@@ -353,7 +353,8 @@ class ScriptedController:
 
 
 def rclpy_spin_once(node, timeout):
-    """One wait for an event, then every queued message (rosutil.take_pending)."""
+    """One wait for an event, then the queued messages (rosutil.take_pending, at most
+    TAKE_LIMIT per subscription)."""
     import rclpy
 
     rclpy.spin_once(node, timeout_sec=timeout)
