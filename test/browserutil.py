@@ -38,10 +38,17 @@ def text(page, selector: str) -> str:
 
 
 def wait_text(page, selector: str, pattern: str, timeout_s: float = 10.0) -> str:
-    """Wait until the element's text matches the regular expression; return the text."""
-    page.wait_for_function(
-        "([sel, pat]) => new RegExp(pat).test(document.querySelector(sel).textContent)",
-        arg=[selector, pattern],
-        timeout=timeout_s * 1000,
-    )
+    """Wait until the element's text matches the regular expression; return the text. On a
+    timeout, an AssertionError names the element, the pattern and the text it showed."""
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    try:
+        page.wait_for_function(
+            "([sel, pat]) => new RegExp(pat).test(document.querySelector(sel).textContent)",
+            arg=[selector, pattern],
+            timeout=timeout_s * 1000,
+        )
+    except PlaywrightTimeout:
+        shown = page.evaluate("(sel) => document.querySelector(sel).textContent", selector)
+        raise AssertionError(f"{selector} did not match {pattern!r} within {timeout_s} s: it shows {shown!r}") from None
     return text(page, selector)
