@@ -47,7 +47,7 @@ from pathlib import Path
 import pytest
 
 from browserutil import chromium, text, wait_text
-from rosutil import PEERS, Process, python_module
+from rosutil import PEERS, TAKE_LIMIT, Process, python_module
 
 pytestmark = pytest.mark.ros
 
@@ -125,7 +125,12 @@ class Listener:
         while self._polling:
             now = time.time()
             rows_s, rows_c = [], []
-            while (taken := self._state_sub.handle.take_message(self._state_sub.msg_type, False)) is not None:
+            # bounded (rosutil.TAKE_LIMIT): rows taken are handed on every pass, also while
+            # this thread takes fewer than arrive
+            for _ in range(TAKE_LIMIT):
+                taken = self._state_sub.handle.take_message(self._state_sub.msg_type, False)
+                if taken is None:
+                    break
                 m = taken[0]
                 s = m.header.stamp
                 rows_s.append(
@@ -139,7 +144,10 @@ class Listener:
                         max(map(abs, m.velocity), default=0.0),
                     )
                 )
-            while (taken := self._command_sub.handle.take_message(self._command_sub.msg_type, False)) is not None:
+            for _ in range(TAKE_LIMIT):
+                taken = self._command_sub.handle.take_message(self._command_sub.msg_type, False)
+                if taken is None:
+                    break
                 rows_c.append((now, tuple(taken[0].effort)))
             with self.lock:
                 self.states.extend(rows_s)
