@@ -31,7 +31,7 @@ Per bag (analyze_bag), from /exo/controller_state and /exo/task/status:
 Across bags (table3): grouped by method = (ControllerState.controller, .gravity), per joint:
 n, min, max, mean, variance (sample variance, ddof = 1, rad^2; 0 for a single bag) and range
 (max - min) of the per-bag RMSE. The paper's Table III column "Variance of RMSE" equals
-max - min in every row (paper-notes.md): it is the range, reported here as `range`, beside the
+max - min in every row (docs/design-decisions.md): it is the range, reported here as `range`, beside the
 true variance.
 
 Outputs (main): DIR/report.json, DIR/report.md, DIR/figures/<bag>_tracking.png (reference vs

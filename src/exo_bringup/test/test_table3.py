@@ -40,7 +40,7 @@ def test_table3_main_writes_json_figure_and_numpy_statistics(tmp_path, capsys):
             )
             assert stats["range"] == pytest.approx(values.max() - values.min(), abs=1e-18)
             paper = doc["paper"][method][joint]
-            # paper-notes: Table III's "variance" column is max - min in every row.
+            # Table III's "variance" column is max - min in every row (docs/design-decisions.md).
             assert paper["range"] == pytest.approx(paper["variance_column"], abs=1e-9)
     assert doc["paper"]["pd_full_gc"]["shoulder_flexion"]["mean"] == 0.0448
     assert doc["settings"]["seeds"] == [0, 1] and doc["settings"]["batch"]["trials"] == 8

@@ -32,7 +32,7 @@ exoskeleton:
 # The 2-DOF benchmark of section IV (Slotine and Li's arm); here u is in N m.
 benchmark_2dof:
   # The paper's figures come from a continuous-time simulation; kd = 400 sampled at 1 ms
-  # destabilises joint 2 (paper-notes), 0.5 ms is stable.
+  # destabilises joint 2 (docs/design-decisions.md, "Sampling time T_s"), 0.5 ms is stable.
   sampling_time_s: 0.0005
   gains:
     joint1: {k1: 600.0, k2: 400.0, rho: 5.0, lam: 200.0}

@@ -72,7 +72,7 @@ class GravityCompensator:
     torque(q, mode) is gravity_torque(q, model, mode) without re-reading the model every call
     (the controller's hot path).
 
-    Closed form (a design choice for speed, issue 9; the frames are those of
+    Closed form (chosen for speed: it runs in every control step; the frames are those of
     exo_planning.kinematics, Table I: alpha = -pi/2, pi/2, 0, 0, a = 0, 0, L_u, L_f, d = 0).
     The shoulder joints' axes all pass through the origin, and R_{0,2} = Rz(theta1) Rx(-pi/2)
     Rz(theta2) Rx(pi/2) has the columns

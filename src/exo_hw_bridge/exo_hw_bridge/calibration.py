@@ -8,7 +8,7 @@ robot model's actuator gain (src/exo_planning/config/robot.yaml):
     q [rad]        = offset_rad + encoder_direction * 2 pi * counts / counts_per_rev
     dq [rad/s]     = encoder_direction * 2 pi * counts_per_s / counts_per_rev
     driver counts  = motor_direction * round(tau [N m] / torque_nm_per_count)
-    u [driver unit] = tau [N m] / command_gain_nm_per_unit     (paper-notes "Units convention")
+    u [driver unit] = tau [N m] / command_gain_nm_per_unit     (docs/design-decisions.md, "Unit of u")
 
 One driver count on the wire is a fixed joint torque (torque_nm_per_count, 0.01 N m by
 default), deliberately independent of robot.yaml's command gain: that gain is the

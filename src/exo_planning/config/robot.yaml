@@ -31,7 +31,7 @@ anatomical_offset_rad:
 fixed_joints:
   shoulder_rotation: 1.5707963267948966   # rad
 
-# Base frame 0 (the paper does not give it; paper-notes "direction of gravity").
+# Base frame 0 (the paper does not give it; docs/design-decisions.md, "Base frame and gravity").
 # Right arm. x0 points laterally (to the user's right), y0 points up, z0 points backward
 # (posterior). Gravity is therefore along -y0. With this choice:
 #   - theta3 = -pi/2, theta4 = 0 is the arm hanging at the side; theta3 = 0 is the upper
@@ -113,7 +113,7 @@ limits:
   # drives further toward the limit is passed.
   soft_margin_rad: 0.05
 
-# Actuator: the paper's controller output u has no stated unit (paper-notes, Table II).
+# Actuator: the paper's controller output u has no stated unit (docs/design-decisions.md, "Unit of u").
 # The project reads u as a motor-driver command in "driver units" and converts it to
 # joint torque with command_gain_nm_per_unit. The gain is the single calibration of the
 # simulator against Table III's PD + full gravity compensation row (docs/calibration.md).

@@ -121,7 +121,7 @@ def test_table_iv_holding_torque_arm_forward_horizontal(model):
     fore_mass = 0.307 + 0.886 + 0.5
     g = dyn.gravity_torques([[0.0, 0.0, 0.0]])[0]
     # Flexion and elbow must push up (positive) to hold; abduction carries nothing here
-    # because the arm lies on its axis (paper-notes, "direction of gravity").
+    # because the arm lies on its axis (docs/design-decisions.md, "Base frame and gravity").
     assert g[1] == pytest.approx(G * (upper + fore_mass * lu + fore), rel=1e-12)
     assert g[2] == pytest.approx(G * fore, rel=1e-12)
     assert g[0] == pytest.approx(0.0, abs=1e-12)

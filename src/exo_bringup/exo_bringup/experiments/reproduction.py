@@ -7,7 +7,7 @@ Runs (or, with --reuse, reads from DIR when present) the experiments behind the 
 
 * Table III / Fig. 8: exo_bringup.experiments.table3 (DIR/table3/table3.json, PNG);
 * the 2-DOF benchmark of section IV: exo_bringup.experiments.benchmark_2dof.run_benchmark
-  (another engineer's module; DIR/benchmark/results.json);
+  (DIR/benchmark/results.json; docs/benchmark-2dof.md gives its choices);
 * the tuning procedure: exo_bringup.experiments.tuning_run (DIR/tuning/tuning.json);
 * the calibration: read from DIR/calibration/calibration.json when it exists (the search
   itself is exo_bringup.experiments.calibration, run once; docs/calibration.md) and from
@@ -234,7 +234,7 @@ def _benchmark_section(res: dict) -> list:
         f"controller sampled every {s.get('control_period_s', float('nan')) * 1e3:g} ms, RK4 plant at "
         f"{s.get('integration_step_s', float('nan')) * 1e3:g} ms, {s.get('duration_s', float('nan')):g} s, "
         f"metrics over t >= {s.get('metrics_start_s', float('nan')):g} s "
-        "(exo_bringup.experiments.benchmark_2dof, owned by another engineer; its docs give every choice).",
+        "(exo_bringup.experiments.benchmark_2dof; docs/benchmark-2dof.md gives every choice).",
         "",
         "| method | case | paper error amplitude j1 / j2 (rad) | sim amplitude j1 / j2 (rad) | sim RMSE j1 / j2 "
         "(rad) | sim torque total variation j1 / j2 (N m/s) |",
@@ -589,7 +589,7 @@ def benchmark_discussion(bench) -> list:
         text += (
             f" PD: {pd0[0]:.3f} / {pd1[0]:.3f} rad on joint 1 without / with the disturbance, the paper's \"about 0.04 /"
             f' 0.09" (the check that plant and integration are right); joint 2 comes out smaller ({pd0[1]:.3f} /'
-            f" {pd1[1]:.3f}), as paper-notes predicts for the textbook arm."
+            f" {pd1[1]:.3f}), as with the textbook arm (docs/benchmark-2dof.md)."
         )
     if fs0 is not None and pd0 is not None and fs1 is not None and pd1 is not None:
         ratio = np.concatenate([fs0 / pd0, fs1 / pd1])

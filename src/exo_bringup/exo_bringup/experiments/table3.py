@@ -44,7 +44,7 @@ Design choices (also in docs/calibration.md and REPRODUCTION.md):
   error e = q_d - q of the controller's state (encoder angle); statistics over the trials:
   min, max, mean, sample variance (ddof = 1, rad^2), std (ddof = 1) and range = max - min.
   The paper's "Variance of RMSE" column equals max - min in all twelve rows
-  (paper-notes): it is the range, and it is compared with our range, not our variance.
+  (docs/design-decisions.md): it is the range, and it is compared with our range, not our variance.
 """
 
 from __future__ import annotations
