@@ -28,16 +28,15 @@ from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from exo_control.names import CONTROLLERS, GAIN_PARAMETERS, GRAVITY_MODES
+from exo_planning.robot_model import ACTUATED_JOINTS
 from exo_planning.tasks import MAX_TIME_SCALE
 
-#: Control laws the page offers (asmc is offered and refused by the controller on the
-#: exoskeleton with its reason: the page shows what the controller says, it does not guess).
-CONTROLLERS = ("pd", "smc", "fsmc", "asmc")
-#: Gravity compensation modes of eq. (23).
-GRAVITY_MODES = ("none", "partial", "full")
 #: The controller's per-joint gain parameters <joint>.<gain> (Table II; lambda of eq. 19).
-GAIN_NAMES = ("k1", "k2", "rho", "lambda")
-DEFAULT_JOINTS = ("shoulder_abduction", "shoulder_flexion", "elbow_flexion")
+#: The page offers every controller, asmc too: the controller refuses it on the exoskeleton
+#: with its reason, and the page shows what the controller says rather than guessing.
+GAIN_NAMES = tuple(GAIN_PARAMETERS)
+DEFAULT_JOINTS = ACTUATED_JOINTS
 DEFAULT_TASKS = ("drinking", "eating")
 GLOVE_STATES = ("open", "closing", "closed", "opening")  # exo_msgs/GloveState constants 0..3
 OPS = ("set_mode", "set_gain", "start_task", "cancel_task", "glove", "estop", "reset")

@@ -11,9 +11,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from exo_bringup.console_core import ConsoleConfig
+from exo_control.names import CONTROLLERS, GRAVITY_MODES
 
-CONTROLLERS = ("pd", "smc", "fsmc", "asmc")
-GRAVITY_MODES = ("none", "partial", "full")
 HARDWARE = ("sim", "emulated", "serial")
 MODES = ("lockstep", "realtime")
 #: The operator console's port unless one is given (0 = a free one, which it logs).

@@ -54,6 +54,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from exo_control.controller import CONTROLLER_STATE_FIELDS, ControllerInputError, JointController, ModeError
 from exo_control.gains import GainError, load_gains
+from exo_control.names import GAIN_PARAMETERS
 from exo_control.reference import ReferenceQueue, ReferenceQueueError, segment_from_trajectory_msg
 from exo_msgs.msg import ControllerState, JointCommand, TrackingStatistics
 from exo_msgs.srv import SetControlMode
@@ -65,9 +66,6 @@ from exo_planning.stamps import seconds_to_stamp, stamp_to_seconds
 from exo_planning.tracking import TrackingAccumulator
 from exo_planning.trajectory import TrajectoryError
 
-#: ROS parameter name of each gain: <joint>.<gain> (lambda is a Python keyword, so the
-#: law's argument is called lam; the parameter keeps the paper's name).
-GAIN_PARAMETERS = {"k1": "k1", "k2": "k2", "rho": "rho", "lambda": "lam"}
 #: Tracking totals the publisher keeps for late readers: 100 messages, 2 s at 500 Hz with the
 #: default decimation of 10 (a late reader's history starts before a task that just began).
 TRACKING_HISTORY = 100

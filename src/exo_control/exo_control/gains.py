@@ -24,6 +24,8 @@ from typing import Any
 import numpy as np
 import yaml
 
+from .names import GAIN_PARAMETERS
+
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
 _INSTALLED_SHARE = Path(__file__).resolve().parents[4] / "share" / "exo_control" / "config"
 
@@ -37,7 +39,8 @@ TABLE_II = {
     "shoulder_flexion": {"k1": 18.0, "k2": 1.08, "rho": 0.8, "lam": 2.0},
     "elbow_flexion": {"k1": 11.0, "k2": 0.22, "rho": 0.3, "lam": 2.0},
 }
-GAIN_NAMES = ("k1", "k2", "rho", "lam")
+#: The gains' names as the control laws' arguments (names.GAIN_PARAMETERS gives the ROS names).
+GAIN_NAMES = tuple(GAIN_PARAMETERS.values())
 
 
 class GainError(ValueError):

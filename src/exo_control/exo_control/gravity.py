@@ -36,9 +36,9 @@ from __future__ import annotations
 import numpy as np
 
 from . import kernel
+from .names import GRAVITY_MODES
 
 #: Gravity compensation modes (section V.B).
-GRAVITY_MODES = ("none", "partial", "full")
 _SEGMENT_SETS = {"partial": "exoskeleton", "full": "all"}
 
 

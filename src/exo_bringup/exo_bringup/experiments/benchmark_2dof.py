@@ -51,6 +51,7 @@ from pathlib import Path
 import numpy as np
 
 from exo_control.adaptive import DEFAULT_GAMMA, DEFAULT_KD, DEFAULT_LAMBDA, AdaptiveSlidingModeController
+from exo_control.names import CONTROLLERS
 from exo_sim.two_link import (
     DISTURBANCE_AMPLITUDE_NM,
     FRICTION_READINGS,
@@ -60,7 +61,8 @@ from exo_sim.two_link import (
     simulate_closed_loop,
 )
 
-METHODS = ("pd", "smc", "fsmc", "asmc")
+#: The benchmark runs every controller of the paper: here ASMC has the regressor it needs.
+METHODS = CONTROLLERS
 CASES = ("no_disturbance", "disturbance")
 DERIVATIVES = ("velocity", "difference")
 
@@ -162,7 +164,7 @@ class SlidingLawPolicy:
     """
 
     def __init__(self, method: str, gains: dict, control_period_s: float, derivative: str = "velocity") -> None:
-        if method not in ("pd", "smc", "fsmc"):
+        if method not in _laws().CONTROLLER_KINDS:
             raise BenchmarkError(f"SlidingLawPolicy handles pd, smc and fsmc, got {method!r}")
         if derivative not in DERIVATIVES:
             raise BenchmarkError(f"derivative must be one of {DERIVATIVES}, got {derivative!r}")
@@ -215,7 +217,7 @@ def make_policy(method: str, settings: BenchmarkSettings, batch: int):
     """The sampled controller for one method over ``batch`` runs."""
     if method == "asmc":
         return AdaptivePolicy(settings, batch)
-    if method in ("pd", "smc", "fsmc"):
+    if method in _laws().CONTROLLER_KINDS:
         return SlidingLawPolicy(method, settings.gains, settings.control_period_s, settings.derivative)
     raise BenchmarkError(f"unknown method {method!r}; choose from {METHODS}")
 

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from exo_control.names import CONTROLLERS, GRAVITY_MODES
 from exo_planning.robot_model import ACTUATED_JOINTS
 
 from .table3 import METHOD_NAMES, METHODS, PAPER_JOINT_NUMBER, PAPER_TABLE_III, ProgressBar
@@ -91,7 +92,7 @@ def gravity_load_summary(model=None, bottle_kg: float = 0.65) -> dict:
             "full": total - comp.torque(q, "full"),
         }
     out = {}
-    for mode in ("none", "partial", "full"):
+    for mode in GRAVITY_MODES:
         out[mode] = np.max([np.abs(r[mode]) for r in rows.values()], axis=0)
     out["poses"] = rows
     return out
@@ -241,7 +242,7 @@ def _benchmark_section(res: dict) -> list:
         "|---|---|---|---|---|---|",
     ]
     paper = res.get("paper", {})
-    for m in ("pd", "smc", "fsmc", "asmc"):
+    for m in CONTROLLERS:
         if m not in res:
             continue
         for case in ("no_disturbance", "disturbance"):

@@ -52,6 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from exo_control.gains import GAIN_NAMES, TABLE_II, GainBounds, GainSet, load_gains
+from exo_control.names import GRAVITY_MODES
 from exo_control.tuning import Response, find_ultimate_gain, tune_rho, ziegler_nichols_pd
 from exo_planning.robot_model import ACTUATED_JOINTS
 
@@ -335,7 +336,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder (tuning.json)")
     p.add_argument("--seeds", type=int, default=2, help="drinking-task trials averaged per stage-2 evaluation")
     p.add_argument("--time-scale", type=float, default=1.0, help="task time scale of stage 2")
-    p.add_argument("--gravity", default="full", choices=["none", "partial", "full"])
+    p.add_argument("--gravity", default="full", choices=GRAVITY_MODES)
     p.add_argument("--kp-start", type=float, default=2.0)
     p.add_argument("--kp-max", type=float, default=5000.0)
     p.add_argument("--step", type=float, default=0.02, help="reference step of the ZN experiment, rad")
