@@ -30,6 +30,7 @@ from pathlib import Path
 
 from exo_control.names import CONTROLLERS, GAIN_PARAMETERS, GRAVITY_MODES
 from exo_planning.robot_model import ACTUATED_JOINTS
+from exo_planning.stamps import NS_PER_S, ns_to_seconds
 from exo_planning.tasks import MAX_TIME_SCALE
 
 #: The controller's per-joint gain parameters <joint>.<gain> (Table II; lambda of eq. 19).
@@ -357,9 +358,9 @@ def cdr_header_stamp(raw: bytes) -> float | None:
     if len(raw) < 12 or raw[0] != 0 or raw[1] != 1:
         return None
     sec, nanosec = struct.unpack_from("<iI", raw, 4)
-    if nanosec >= 1_000_000_000:
+    if nanosec >= NS_PER_S:
         return None
-    return sec + nanosec * 1e-9
+    return ns_to_seconds(sec * NS_PER_S + nanosec)
 
 
 class Decimator:

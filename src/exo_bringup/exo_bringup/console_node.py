@@ -84,6 +84,7 @@ from exo_msgs.msg import ControllerState, GloveCommand, GloveState, TaskStatus
 from exo_msgs.srv import SetControlMode
 from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
 from exo_planning.spinning import shutdown_race
+from exo_planning.stamps import stamp_to_seconds
 
 
 def anatomical_offsets(joints) -> tuple:
@@ -112,10 +113,6 @@ class CallFailed(Exception):
     """A ROS call could not be made or got no answer; the text says why."""
 
 
-def stamp_s(stamp) -> float:
-    return stamp.sec + stamp.nanosec * 1e-9
-
-
 def controller_dict(msg: ControllerState) -> dict:
     return {
         "joint_names": list(msg.joint_names),
@@ -127,7 +124,7 @@ def controller_dict(msg: ControllerState) -> dict:
         "gravity": msg.gravity,
         "safety_state": msg.safety_state,
         "safety_reason": msg.safety_reason,
-        "stamp_s": stamp_s(msg.header.stamp),
+        "stamp_s": stamp_to_seconds(msg.header.stamp),
     }
 
 

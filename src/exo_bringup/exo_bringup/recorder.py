@@ -45,6 +45,8 @@ from pathlib import Path
 
 import yaml
 
+from exo_planning.stamps import split_ns
+
 #: rosbag2 metadata.yaml version written (Jazzy's: QoS policies as strings, a list per topic).
 ROSBAG2_METADATA_VERSION = 9
 #: The separator rosbag2 puts between the sections of a full message definition.
@@ -241,7 +243,8 @@ def duration_dict(ns: int) -> dict:
     ns = int(ns)
     if ns < 0:
         raise RecorderError(f"negative QoS duration: {ns} ns")
-    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+    sec, nsec = split_ns(ns)
+    return {"sec": sec, "nsec": nsec}
 
 
 def qos_profile_dict(

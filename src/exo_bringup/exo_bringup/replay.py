@@ -26,6 +26,8 @@ import sys
 import time
 from dataclasses import dataclass, field
 
+from exo_planning.stamps import split_ns
+
 REPLAY_DEPTH = 1000
 #: How long the end of a replay waits for subscribers to acknowledge the last messages, s.
 ACK_TIMEOUT_S = 3.0
@@ -154,7 +156,7 @@ def replay(node, bag, *, rate: float = 1.0, topics=None, clock_hz: float = 100.0
     def publish_clock(at_wall: float) -> None:
         ns = t0_bag + int(round((at_wall - t0_wall) * rate * 1e9))
         msg = Clock()
-        msg.clock.sec, msg.clock.nanosec = divmod(ns, 1_000_000_000)
+        msg.clock.sec, msg.clock.nanosec = split_ns(ns)
         clock_pub.publish(msg)
         stats.clock_messages += 1
 

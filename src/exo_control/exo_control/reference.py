@@ -33,6 +33,8 @@ import math
 
 import numpy as np
 
+from exo_planning.stamps import ns_to_seconds, stamp_to_ns
+
 
 class ReferenceQueueError(ValueError):
     """A segment, hold pose or sample time the queue cannot use; the queue is unchanged."""
@@ -151,13 +153,12 @@ def segment_from_points(stamp_ns: int, times_from_start_ns, positions, velocitie
     from exo_planning.trajectory import JointTrajectorySpline
 
     rel = np.asarray(times_from_start_ns, dtype=np.int64)
-    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
     return JointTrajectorySpline(
-        (rel // 1_000_000_000) + (rel % 1_000_000_000) * 1e-9,
+        ns_to_seconds(rel),
         positions,
         velocities,
         accelerations,
-        start_time_s=sec + nanosec * 1e-9,
+        start_time_s=ns_to_seconds(int(stamp_ns)),
     )
 
 
@@ -194,7 +195,7 @@ def segment_from_trajectory_msg(msg, joint_names):
         for field in ("velocities", "accelerations"):
             if len(getattr(point, field)) not in (0, n):
                 raise ValueError(f"point {i}: {len(getattr(point, field))} {field} for {n} joints")
-        times_ns.append(point.time_from_start.sec * 1_000_000_000 + point.time_from_start.nanosec)
+        times_ns.append(stamp_to_ns(point.time_from_start))
         q.append(point.positions)
         dq.append(point.velocities if len(point.velocities) else zeros)
         ddq.append(point.accelerations if len(point.accelerations) else zeros)
@@ -202,5 +203,5 @@ def segment_from_trajectory_msg(msg, joint_names):
     positions, dq, ddq = (np.array(rows, dtype=float)[:, order] for rows in (q, dq, ddq))
     if not np.all(np.isfinite(positions)):
         raise ValueError("a point has a non-finite position")
-    stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+    stamp_ns = stamp_to_ns(msg.header.stamp)
     return segment_from_points(stamp_ns, times_ns, positions, dq, ddq), stamp_ns == 0

@@ -70,6 +70,7 @@ from exo_hw_bridge.transport import SerialTransport, TransportError
 from exo_msgs.msg import GloveCommand, GloveState, JointCommand
 from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
 from exo_planning.spinning import shutdown_race, sigint_through_rclpy
+from exo_planning.stamps import split_ns, stamp_to_ns
 
 #: How long a service or a transition waits for the device's ACK, s.
 SERVICE_ACK_TIMEOUT_S = 1.0
@@ -98,10 +99,6 @@ DURATION_PARAMETERS = (
 )
 # fmt: on
 _LEVELS = {LEVEL_OK: DiagnosticStatus.OK, LEVEL_WARN: DiagnosticStatus.WARN, LEVEL_ERROR: DiagnosticStatus.ERROR}
-
-
-def stamp_ns(stamp) -> int:
-    return stamp.sec * 1_000_000_000 + stamp.nanosec
 
 
 def glove_msg_state(requested: bool, output: bool) -> int:
@@ -348,7 +345,7 @@ class SerialBridge(LifecycleNode):
     def _publish_events(self, events):
         msg = self._state_msg
         for s in events.joint_states:
-            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(s.stamp_ns, 1_000_000_000)
+            msg.header.stamp.sec, msg.header.stamp.nanosec = split_ns(s.stamp_ns)
             msg.position = s.position_rad.tolist()
             msg.velocity = s.velocity_rad_s.tolist()
             msg.effort = s.effort_nm.tolist()
@@ -380,13 +377,13 @@ class SerialBridge(LifecycleNode):
             self._core.reject_command()
             self.get_logger().error(f"joint command rejected: {exc}", throttle_duration_sec=1.0)
             return
-        self._core.command_torque(effort, stamp_ns(msg.header.stamp) or None)
+        self._core.command_torque(effort, stamp_to_ns(msg.header.stamp) or None)
 
     def _on_glove(self, msg: GloveCommand):
         if msg.command not in (GloveCommand.OPEN, GloveCommand.CLOSE):
             self.get_logger().error(f"glove command rejected: unknown command {msg.command}")
             return
-        self._core.command_glove(msg.command == GloveCommand.CLOSE, stamp_ns(msg.header.stamp))
+        self._core.command_glove(msg.command == GloveCommand.CLOSE, stamp_to_ns(msg.header.stamp))
 
     def _on_estop_matched(self, info) -> None:
         if info.current_count_change > 0 and self._core.host_estop:

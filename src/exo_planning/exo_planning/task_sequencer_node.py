@@ -46,7 +46,7 @@ from exo_planning.qos import latched_qos
 from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
 from exo_planning.sequencer import DEFAULT_USER_TASK_DIR, SequencerError, TaskRun, find_task
 from exo_planning.spinning import shutdown_race, sigint_through_rclpy
-from exo_planning.stamps import seconds_to_stamp, stamp_to_seconds
+from exo_planning.stamps import seconds_to_ns, seconds_to_stamp, split_ns, stamp_to_seconds
 from exo_planning.tasks import TaskError, load_task, time_scale_refusal
 from exo_planning.tracking import TrackingTotals
 from exo_planning.trajectory import JointTrajectorySpline
@@ -73,8 +73,8 @@ def spline_to_msg(spline: JointTrajectorySpline, stamp_s: float) -> JointTraject
         point.positions = q.tolist()
         point.velocities = dq.tolist()
         point.accelerations = ddq.tolist()
-        ns = int(round(t * 1e9))
-        point.time_from_start = Duration(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+        sec, nanosec = split_ns(seconds_to_ns(t))
+        point.time_from_start = Duration(sec=sec, nanosec=nanosec)
         msg.points.append(point)
     return msg
 

@@ -85,6 +85,7 @@ from exo_msgs.srv import InjectDisturbance, ResetSim, SetPayload
 from exo_planning.qos import every_sample_qos
 from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
 from exo_planning.spinning import shutdown_race, sigint_through_rclpy
+from exo_planning.stamps import seconds_to_ns, split_ns, stamp_to_ns
 from exo_planning.tasks import TaskError, load_task
 from exo_sim.pacing import RealTimeCap
 from exo_sim.scene import GloveSchedule, apply_scene, task_scene
@@ -111,10 +112,6 @@ FIRST_STATE_REPEAT_S = 0.05
 REJECT_LOG_PERIOD_S = 1.0
 #: Response times kept for the diagnostics' percentiles (10 s at 1 kHz).
 RESPONSE_WINDOW = 10_000
-
-
-def stamp_ns(stamp) -> int:
-    return stamp.sec * 1_000_000_000 + stamp.nanosec
 
 
 def stamp_ns_of(measurement) -> int:
@@ -374,13 +371,13 @@ class SimNode(Node):
 
     # --- stepping ---------------------------------------------------------------------------
     def _publish_clock(self, ns: int):
-        self._clock_msg.clock.sec, self._clock_msg.clock.nanosec = divmod(ns, 1_000_000_000)
+        self._clock_msg.clock.sec, self._clock_msg.clock.nanosec = split_ns(ns)
         self._clock_pub.publish(self._clock_msg)
 
     def _publish_state(self, m) -> None:
-        ns = int(round(m.time_s * 1e9))
+        ns = seconds_to_ns(m.time_s)
         msg = self._state_msg
-        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, 1_000_000_000)
+        msg.header.stamp.sec, msg.header.stamp.nanosec = split_ns(ns)
         msg.position = m.position_rad[0].tolist()
         msg.velocity = m.velocity_rad_s[0].tolist()
         msg.effort = m.effort_nm[0].tolist()
@@ -426,7 +423,7 @@ class SimNode(Node):
         effort = self._parse_command(msg)
         if effort is None:
             return
-        ns = stamp_ns(msg.header.stamp)
+        ns = stamp_to_ns(msg.header.stamp)
         if self._awaiting_ns is None:
             fresh = False
         elif self._mode == "lockstep":
@@ -523,7 +520,7 @@ class SimNode(Node):
         if msg.command not in (GloveCommand.OPEN, GloveCommand.CLOSE):
             self.get_logger().error(f"glove command rejected: unknown command {msg.command}")
             return
-        self._glove_schedule.add(stamp_ns(msg.header.stamp), msg.command == GloveCommand.CLOSE)
+        self._glove_schedule.add(stamp_to_ns(msg.header.stamp), msg.command == GloveCommand.CLOSE)
 
     def _apply_glove_commands(self) -> None:
         if self._glove_schedule.apply_due(self._sim):

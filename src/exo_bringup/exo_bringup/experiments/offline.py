@@ -44,6 +44,7 @@ from exo_control.controller import CONTROLLER_STATE_FIELDS, JointController
 from exo_control.gains import load_gains
 from exo_control.reference import ReferenceQueue, segment_from_points, spline_points_ns
 from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
+from exo_planning.stamps import ns_to_seconds, seconds_to_ns
 from exo_planning.tasks import load_task
 from exo_sim.realism import draw_trials, stack_trials
 from exo_sim.scene import GloveSchedule, apply_scene, task_scene
@@ -55,9 +56,7 @@ RECORDED = CONTROLLER_STATE_FIELDS
 
 def ros_time(seconds: float) -> float:
     """seconds -> builtin_interfaces/Time (integer ns) -> seconds, as a subscriber sees it."""
-    ns = int(round(seconds * 1e9))
-    sec, nanosec = divmod(ns, 1_000_000_000)
-    return sec + nanosec * 1e-9
+    return ns_to_seconds(seconds_to_ns(seconds))
 
 
 @dataclass
@@ -99,8 +98,7 @@ def step_times(t0: float, period_s: float, steps: int):
     element by element the same IEEE operations as the scalar expressions."""
     sim = t0 + np.arange(steps) * period_s
     ns = np.rint(sim * 1e9).astype(np.int64)
-    sec, nanosec = np.divmod(ns, 1_000_000_000)
-    return sim, ns, sec.astype(float) + nanosec * 1e-9
+    return sim, ns, ns_to_seconds(ns)
 
 
 #: Parsed configuration files by (what, file stamps, arguments): repeated runs in one process
