@@ -156,7 +156,7 @@ def test_activate_applies_the_commands(driver):
 
 
 def test_deactivate_makes_the_device_limp_within_one_watchdog_period(driver):
-    from exo_hw_bridge.bridge_node import stamp_ns
+    from exo_planning.stamps import stamp_to_ns
     from exo_hw_bridge.calibration import load_bridge_config
 
     watchdog_ns = load_bridge_config().device.watchdog_timeout_ms * 10**6
@@ -164,7 +164,7 @@ def test_deactivate_makes_the_device_limp_within_one_watchdog_period(driver):
     assert driver.transition("deactivate"), driver.outputs()
     assert driver.state() == "inactive"
     window = driver.observe()
-    late = [m for m in window if stamp_ns(m.header.stamp) > requested_ns + watchdog_ns]
+    late = [m for m in window if stamp_to_ns(m.header.stamp) > requested_ns + watchdog_ns]
     assert late, "no joint state after deactivate"
     assert np.all(efforts(late) == 0.0), "torque applied one watchdog period after deactivate"
 
