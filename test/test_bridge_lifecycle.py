@@ -156,8 +156,8 @@ def test_activate_applies_the_commands(driver):
 
 
 def test_deactivate_makes_the_device_limp_within_one_watchdog_period(driver):
-    from exo_planning.stamps import stamp_to_ns
     from exo_hw_bridge.calibration import load_bridge_config
+    from exo_planning.stamps import stamp_to_ns
 
     watchdog_ns = load_bridge_config().device.watchdog_timeout_ms * 10**6
     requested_ns = driver.node.get_clock().now().nanoseconds  # the bridge stamps on this clock too
