@@ -33,9 +33,10 @@ from exo_planning.robot_model import ACTUATED_JOINTS
 from exo_planning.stamps import NS_PER_S, ns_to_seconds
 from exo_planning.tasks import MAX_TIME_SCALE
 
+# The page offers every controller of names.CONTROLLERS, asmc too: the controller refuses it
+# on the exoskeleton with its reason, and the page shows what the controller says rather
+# than guessing.
 #: The controller's per-joint gain parameters <joint>.<gain> (Table II; lambda of eq. 19).
-#: The page offers every controller, asmc too: the controller refuses it on the exoskeleton
-#: with its reason, and the page shows what the controller says rather than guessing.
 GAIN_NAMES = tuple(GAIN_PARAMETERS)
 DEFAULT_JOINTS = ACTUATED_JOINTS
 DEFAULT_TASKS = ("drinking", "eating")
