@@ -30,7 +30,7 @@ from pathlib import Path
 
 from exo_control.names import CONTROLLERS, GAIN_PARAMETERS, GRAVITY_MODES
 from exo_planning.robot_model import ACTUATED_JOINTS
-from exo_planning.stamps import NS_PER_S, ns_to_seconds
+from exo_planning.stamps import NS_PER_S, fields_to_seconds
 from exo_planning.tasks import MAX_TIME_SCALE
 
 # The page offers every controller of names.CONTROLLERS, asmc too: the controller refuses it
@@ -361,7 +361,7 @@ def cdr_header_stamp(raw: bytes) -> float | None:
     sec, nanosec = struct.unpack_from("<iI", raw, 4)
     if nanosec >= NS_PER_S:
         return None
-    return ns_to_seconds(sec * NS_PER_S + nanosec)
+    return fields_to_seconds(sec, nanosec)
 
 
 class Decimator:

@@ -33,7 +33,7 @@ import math
 
 import numpy as np
 
-from exo_planning.stamps import ns_to_seconds, stamp_to_ns
+from exo_planning.stamps import ns_to_seconds, seconds_to_ns, stamp_to_ns
 
 
 class ReferenceQueueError(ValueError):
@@ -166,8 +166,8 @@ def spline_points_ns(spline):
     """(stamp_ns, times_from_start_ns, q, dq, ddq) of a spline as a JointTrajectory carries it:
     the stamp is the absolute time of the first point, times count from it."""
     first = spline.start_time
-    stamp_ns = int(round(first * 1e9))
-    rel = np.array([int(round((t - first) * 1e9)) for t in spline.times], dtype=np.int64)
+    stamp_ns = seconds_to_ns(first)
+    rel = np.array([seconds_to_ns(t - first) for t in spline.times], dtype=np.int64)
     return stamp_ns, rel, spline.positions, spline.velocities, spline.accelerations
 
 

@@ -48,4 +48,9 @@ def stamp_to_ns(stamp) -> int:
 
 def stamp_to_seconds(stamp) -> float:
     """Seconds of a builtin_interfaces/Time (anything with sec and nanosec)."""
-    return stamp.sec + stamp.nanosec * 1e-9
+    return fields_to_seconds(stamp.sec, stamp.nanosec)
+
+
+def fields_to_seconds(sec: int, nanosec: int) -> float:
+    """Seconds of a stamp given as its two fields, sec + nanosec * 1e-9."""
+    return sec + nanosec * 1e-9

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from exo_planning.stamps import seconds_to_ns
+
 
 @dataclass(frozen=True)
 class Scene:
@@ -63,7 +65,7 @@ class GloveSchedule:
 
     def apply_due(self, simulator) -> int:
         """Send every command whose stamp has come to the simulator; returns how many."""
-        now_ns = int(round(simulator.time_s * 1e9))
+        now_ns = seconds_to_ns(simulator.time_s)
         applied = 0
         while self._queue and self._queue[0][0] <= now_ns:
             _, closed = self._queue.pop(0)

@@ -116,7 +116,7 @@ RESPONSE_WINDOW = 10_000
 
 def stamp_ns_of(measurement) -> int:
     """The stamp (ns) of a Measurement's state."""
-    return int(round(measurement.time_s * 1e9))
+    return seconds_to_ns(measurement.time_s)
 
 
 def per_joint(names, values, what: str) -> np.ndarray:
@@ -179,10 +179,10 @@ class SimNode(Node):
         if self._mode not in MODES:
             raise ValueError(f"mode {self._mode!r}: choose one of {', '.join(MODES)}")
         self._period = float(self.get_parameter("control_period_s").value)
-        self._period_ns = int(round(self._period * 1e9))
+        self._period_ns = seconds_to_ns(self._period)
         self._timeout = float(self.get_parameter("command_timeout_s").value)
         self._stale_limit = float(self.get_parameter("stale_command_limit_s").value)
-        self._stale_limit_ns = int(round(self._stale_limit * 1e9))
+        self._stale_limit_ns = seconds_to_ns(self._stale_limit)
         if self._period_ns <= 0 or self._timeout <= 0.0 or self._stale_limit < 0.0:
             raise ValueError(
                 "control_period_s and command_timeout_s must be > 0 and stale_command_limit_s >= 0, got "
@@ -283,7 +283,7 @@ class SimNode(Node):
 
     def _publish_idle_clock(self):
         if self._wall_start is None:
-            self._publish_clock(int(round(self._sim.time_s * 1e9)))
+            self._publish_clock(seconds_to_ns(self._sim.time_s))
 
     def _controller_connected(self) -> bool:
         return self._state_pub.get_subscription_count() > 0 and self._cmd_sub.get_publisher_count() > 0
@@ -393,7 +393,7 @@ class SimNode(Node):
         self._publish_glove_state(force=False)
 
     def _sim_ns(self) -> int:
-        return int(round(self._sim.time_s * 1e9))
+        return seconds_to_ns(self._sim.time_s)
 
     def _command_in_force(self) -> np.ndarray:
         """The stale-command policy: the last valid command, or zero once it is too old."""

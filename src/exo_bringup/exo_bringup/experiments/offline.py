@@ -247,7 +247,7 @@ def run_task_offline(
         # One step as the nodes run it (also every event step of the fused runner).
         t = ros_time(measurement.time_s)
         for item in glove_items if k == 0 else ():
-            gloves.add(int(round(item.stamp_s * 1e9)), item.glove == "close")
+            gloves.add(seconds_to_ns(item.stamp_s), item.glove == "close")
         if reference is None:
             # Every trial starts from the same pose and the encoder has no noise, so the
             # first measured pose (what the controller node holds) is the same in each.
@@ -299,7 +299,7 @@ def _fused_runner(ctrl, sim, reference, steps, glove_items, names, record_block,
     _sim_times, sim_ns, controller_times = step_times(sim._t0, sim.control_period_s, steps)
     # GloveSchedule.apply_due sends a command at the first step whose start is at or after its stamp.
     glove_steps = sorted(
-        {int(np.searchsorted(sim_ns, int(round(item.stamp_s * 1e9)), side="left")) for item in glove_items}
+        {int(np.searchsorted(sim_ns, seconds_to_ns(item.stamp_s), side="left")) for item in glove_items}
     )
     rows = [CONTROLLER_STATE_ROWS[name] for name in names]
     return FusedRunner(ctrl, sim, reference, controller_times, glove_steps, rows, record_block, payload)
