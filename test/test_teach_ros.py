@@ -170,7 +170,7 @@ def test_refused_captures_name_the_reason_and_write_nothing(ros_node, teach):
     partial = JointStates(ros_node, GRASP, names=["shoulder_abduction", "shoulder_flexion"])
     _wait_subscribed(ros_node, partial, proc)
     missing = _capture(ros_node, "eating", "plate", proc)
-    assert not missing.success and "lacks ['elbow_flexion']" in missing.message
+    assert not missing.success and "lack ['elbow_flexion']" in missing.message
     partial.stop()
 
 

@@ -32,6 +32,7 @@ import numpy as np
 import yaml
 
 from exo_control.controller import CONTROLLER_STATE_FIELDS
+from exo_planning.robot_model import JointOrderError, joint_order
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_DATA_END = 1, 2, 3, 4, 5, 6, 15
@@ -561,13 +562,10 @@ class ControllerStateSeries:
 
 
 def _joint_order(names, reference, what: str):
-    names = list(names)
-    if list(reference) == names:
-        return list(range(len(names)))
     try:
-        return [names.index(j) for j in reference]
-    except ValueError:
-        raise BagError(f"{what}: joints {names} do not contain {list(reference)}") from None
+        return joint_order(names, reference)
+    except JointOrderError as exc:
+        raise BagError(f"{what}: {exc}") from None
 
 
 def controller_state_arrays(source, topic: str = "/exo/controller_state", joint_names=None) -> ControllerStateSeries:

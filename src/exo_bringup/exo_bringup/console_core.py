@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from exo_control.names import CONTROLLERS, GAIN_PARAMETERS, GRAVITY_MODES
-from exo_planning.robot_model import ACTUATED_JOINTS
+from exo_planning.robot_model import ACTUATED_JOINTS, JointOrderError, joint_order
 from exo_planning.stamps import NS_PER_S, fields_to_seconds
 from exo_planning.tasks import MAX_TIME_SCALE
 
@@ -548,8 +548,8 @@ def reorder(names, values, joints) -> list | None:
     if len(values) != len(names):
         return None
     try:
-        return [values[names.index(j)] for j in joints]
-    except ValueError:
+        return [values[i] for i in joint_order(names, joints)]
+    except JointOrderError:
         return None
 
 

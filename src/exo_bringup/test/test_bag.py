@@ -103,7 +103,7 @@ def test_controller_state_arrays_reorder_joints_and_mark_missing_fields(tmp_path
     with pytest.raises(bagmod.BagError, match="error"):
         bagmod.controller_state_arrays(bad)
     missing = write_bag(tmp_path / "missing", [("/exo/controller_state", 1, controller_state(0, names=JOINTS[:2]))])
-    with pytest.raises(bagmod.BagError, match="do not contain"):
+    with pytest.raises(bagmod.BagError, match=r"lack \[.elbow_flexion.\]"):
         bagmod.controller_state_arrays(missing, joint_names=JOINTS)
     with pytest.raises(bagmod.BagError, match="no /exo/controller_state"):
         bagmod.controller_state_arrays([])

@@ -60,7 +60,7 @@ from exo_msgs.msg import ControllerState, JointCommand, TrackingStatistics
 from exo_msgs.srv import SetControlMode
 from exo_planning.admission import segment_refusal, size_refusal
 from exo_planning.qos import every_sample_qos, latched_qos
-from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
+from exo_planning.robot_model import ACTUATED_JOINTS, JointOrderError, joint_order, load_robot_model
 from exo_planning.spinning import shutdown_race, sigint_through_rclpy
 from exo_planning.stamps import seconds_to_stamp, stamp_to_seconds
 from exo_planning.tracking import TrackingAccumulator
@@ -223,8 +223,8 @@ class JointControllerNode(Node):
         if names == self._index_names:
             return self._index
         try:
-            index = np.array([names.index(j) for j in ACTUATED_JOINTS])
-        except ValueError:
+            index = np.array(joint_order(names))
+        except JointOrderError:
             return None
         self._index, self._index_names = index, list(names)
         return index

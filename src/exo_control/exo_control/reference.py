@@ -33,6 +33,7 @@ import math
 
 import numpy as np
 
+from exo_planning.robot_model import joint_order
 from exo_planning.stamps import ns_to_seconds, seconds_to_ns, stamp_to_ns
 
 
@@ -181,11 +182,9 @@ def segment_from_trajectory_msg(msg, joint_names):
     the message (controller node, test stubs) rebuilds the spline bit for bit.
     """
     names = list(msg.joint_names)
-    if sorted(names) != sorted(joint_names):
-        raise ValueError(f"joint_names must be {list(joint_names)}, got {names}")
+    order = joint_order(names, joint_names, exact=True)
     if not msg.points:
         raise ValueError("no points")
-    order = [names.index(j) for j in joint_names]
     n = len(names)
     times_ns, q, dq, ddq = [], [], [], []
     zeros = [0.0] * n

@@ -165,7 +165,7 @@ def test_segment_from_trajectory_msg_reorders_joints_and_rejects_bad_messages():
     msg.header.stamp = NS(sec=0, nanosec=0)
     assert segment_from_trajectory_msg(msg, joints)[1]
     for broken, reason in (
-        (NS(joint_names=["a", "b"], header=msg.header, points=msg.points), "joint_names"),
+        (NS(joint_names=["a", "b"], header=msg.header, points=msg.points), r"joint names \[.a., .b.\] are not"),
         (NS(joint_names=list(joints), header=msg.header, points=[]), "no points"),
         (NS(joint_names=list(joints), header=msg.header, points=[point(0, [1.0, 2.0])]), "positions"),
         (NS(joint_names=list(joints), header=msg.header, points=[point(0, [1.0, 2.0, 3.0], [1.0])]), "velocities"),

@@ -76,7 +76,7 @@ import numpy as np
 from exo_hw_bridge import protocol as p
 from exo_hw_bridge.calibration import INT16_MAX, BridgeConfig
 from exo_hw_bridge.transport import LinkState, SerialTransport
-from exo_planning.robot_model import ACTUATED_JOINTS
+from exo_planning.robot_model import ACTUATED_JOINTS, JointOrderError, joint_order
 
 #: Attempts of an acknowledged command (other than ESTOP) before the core gives up and logs.
 ACK_ATTEMPTS = 10
@@ -247,12 +247,13 @@ class Request:
 def order_efforts(names: Sequence[str], efforts: Sequence[float]) -> np.ndarray:
     """Efforts (N m) given per name -> (3,) in ACTUATED_JOINTS order; BridgeError if the names
     are not exactly the actuated joints, the lengths differ or a value is not finite."""
-    names = list(names)
-    if sorted(names) != sorted(ACTUATED_JOINTS):
-        raise BridgeError(f"joint names {names} are not {list(ACTUATED_JOINTS)}")
-    if len(efforts) != len(names):
-        raise BridgeError(f"{len(efforts)} efforts for {len(names)} joints")
-    out = np.array([efforts[names.index(j)] for j in ACTUATED_JOINTS], dtype=float)
+    try:
+        order = joint_order(names, exact=True)
+    except JointOrderError as exc:
+        raise BridgeError(str(exc)) from None
+    if len(efforts) != len(order):
+        raise BridgeError(f"{len(efforts)} efforts for {len(order)} joints")
+    out = np.array([efforts[i] for i in order], dtype=float)
     if not np.all(np.isfinite(out)):
         raise BridgeError(f"non-finite effort {out.tolist()}")
     return out

@@ -35,6 +35,32 @@ class RobotModelError(ValueError):
     """A robot description or user profile is malformed; the message says where."""
 
 
+class JointOrderError(ValueError):
+    """Joint names given with values do not name the joints asked for; the message says how."""
+
+
+def joint_order(names, joints=ACTUATED_JOINTS, *, exact: bool = False) -> list[int]:
+    """Index into ``names`` of each of ``joints``, in the order of ``joints``.
+
+    ``[values[i] for i in joint_order(names)]`` reorders values given per name (a JointState,
+    a JointCommand, a trajectory) to ``joints``. exact: ``names`` must be ``joints`` in some
+    order, each once (a command or trajectory for the arm); otherwise ``names`` may name
+    other joints too (a state read from a larger robot). JointOrderError names what is wrong.
+    """
+    names = list(names)
+    joints = list(joints)
+    if names == joints:
+        return list(range(len(joints)))
+    if exact:
+        if sorted(names) != sorted(joints):
+            raise JointOrderError(f"joint names {names} are not {joints}")
+    else:
+        missing = [j for j in joints if j not in names]
+        if missing:
+            raise JointOrderError(f"joint names {names} lack {missing}")
+    return [names.index(j) for j in joints]
+
+
 def config_dir() -> Path:
     """The folder holding robot.yaml, users/ and tasks/ (source tree or install share)."""
     if (CONFIG_DIR / "robot.yaml").exists():

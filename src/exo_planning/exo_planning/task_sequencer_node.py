@@ -43,7 +43,7 @@ from exo_msgs.action import ExecuteTask
 from exo_msgs.msg import GloveCommand, TaskStatus, TrackingStatistics
 from exo_msgs.srv import StartTask
 from exo_planning.qos import latched_qos
-from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
+from exo_planning.robot_model import ACTUATED_JOINTS, joint_order, load_robot_model
 from exo_planning.sequencer import DEFAULT_USER_TASK_DIR, SequencerError, TaskRun, find_task
 from exo_planning.spinning import shutdown_race, sigint_through_rclpy
 from exo_planning.stamps import seconds_to_ns, seconds_to_stamp, split_ns, stamp_to_seconds
@@ -405,7 +405,7 @@ class TaskSequencer(Node):
         stamp = stamp_to_seconds(msg.header.stamp)
         names = list(msg.joint_names)
         try:
-            order = [names.index(j) for j in ACTUATED_JOINTS] if names else [0, 1, 2]
+            order = joint_order(names or ACTUATED_JOINTS)
             q = np.asarray(msg.reference_position, dtype=float)[order]
             dq = np.asarray(msg.reference_velocity, dtype=float)[order]
             sum_sq = np.asarray(msg.sum_squared_error, dtype=float)[order]

@@ -37,7 +37,7 @@ from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import JointState
 
 from exo_msgs.srv import CapturePose
-from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
+from exo_planning.robot_model import ACTUATED_JOINTS, JointOrderError, joint_order, load_robot_model
 from exo_planning.sequencer import DEFAULT_USER_TASK_DIR
 from exo_planning.spinning import shutdown_race, sigint_through_rclpy
 from exo_planning.tasks import TaskError, task_path
@@ -55,12 +55,12 @@ def joint_angles_from_state(msg: JointState) -> tuple:
     message carries no velocities.
     """
     names = list(msg.name)
-    missing = [j for j in ACTUATED_JOINTS if j not in names]
-    if missing:
-        raise CaptureRefused(f"the joint state lacks {missing} (has {names})")
+    try:
+        index = joint_order(names)
+    except JointOrderError as exc:
+        raise CaptureRefused(f"the joint state's {exc}") from None
     if len(msg.position) != len(names):
         raise CaptureRefused(f"the joint state has {len(msg.position)} positions for {len(names)} joints")
-    index = [names.index(j) for j in ACTUATED_JOINTS]
     q = np.asarray(msg.position, dtype=float)[index]
     if not np.all(np.isfinite(q)):
         raise CaptureRefused(f"the joint state has non-finite positions {q.tolist()}")

@@ -83,7 +83,7 @@ from std_srvs.srv import Trigger
 from exo_msgs.msg import GloveCommand, GloveState, JointCommand
 from exo_msgs.srv import InjectDisturbance, ResetSim, SetPayload
 from exo_planning.qos import every_sample_qos
-from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
+from exo_planning.robot_model import ACTUATED_JOINTS, JointOrderError, joint_order, load_robot_model
 from exo_planning.spinning import shutdown_race, sigint_through_rclpy
 from exo_planning.stamps import seconds_to_ns, split_ns, stamp_to_ns
 from exo_planning.tasks import TaskError, load_task
@@ -124,12 +124,13 @@ def per_joint(names, values, what: str) -> np.ndarray:
 
     ValueError with the reason for unknown, missing or repeated names or a wrong count.
     """
-    names = list(names) or list(ACTUATED_JOINTS)
-    if sorted(names) != sorted(ACTUATED_JOINTS):
-        raise ValueError(f"{what}: joint names {names} are not {list(ACTUATED_JOINTS)}")
-    if len(values) != len(names):
-        raise ValueError(f"{what}: {len(values)} values for {len(names)} joints")
-    return np.array([values[names.index(j)] for j in ACTUATED_JOINTS], dtype=float)
+    try:
+        order = joint_order(list(names) or ACTUATED_JOINTS, exact=True)
+    except JointOrderError as exc:
+        raise ValueError(f"{what}: {exc}") from None
+    if len(values) != len(order):
+        raise ValueError(f"{what}: {len(values)} values for {len(order)} joints")
+    return np.array([values[i] for i in order], dtype=float)
 
 
 class SimNode(Node):
@@ -459,17 +460,19 @@ class SimNode(Node):
         Validation only: nothing is latched in the simulator here (a valid command may still be
         stale); the step passes the command in force explicitly.
         """
-        names = list(msg.name)
         kind, reason, effort = "", "", None
-        if sorted(names) != sorted(ACTUATED_JOINTS):
-            kind, reason = "names", f"joint names {names} are not {list(ACTUATED_JOINTS)}"
-        elif len(msg.effort) != len(names):
-            kind, reason = "length", f"{len(msg.effort)} efforts for {len(names)} joints"
+        try:
+            order = joint_order(msg.name, exact=True)
+        except JointOrderError as exc:
+            kind, reason = "names", str(exc)
         else:
-            effort = np.array([msg.effort[names.index(j)] for j in ACTUATED_JOINTS], dtype=float)
-            # The simulator's own test (CommandError): a sum overflowing to inf is refused too.
-            if not (np.all(np.isfinite(effort)) and math.isfinite(float(effort.sum()))):
-                kind, reason = "non-finite", f"non-finite effort {effort.tolist()}"
+            if len(msg.effort) != len(order):
+                kind, reason = "length", f"{len(msg.effort)} efforts for {len(order)} joints"
+            else:
+                effort = np.array([msg.effort[i] for i in order], dtype=float)
+                # The simulator's own test (CommandError): a sum overflowing to inf is refused too.
+                if not (np.all(np.isfinite(effort)) and math.isfinite(float(effort.sum()))):
+                    kind, reason = "non-finite", f"non-finite effort {effort.tolist()}"
         if reason:
             self._counts["rejected_commands"] += 1
             self._log_rejection(

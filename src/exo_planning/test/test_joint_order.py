@@ -1,0 +1,42 @@
+"""robot_model.joint_order: the one reordering of values given per joint name."""
+
+import itertools
+
+import pytest
+
+from exo_planning.robot_model import ACTUATED_JOINTS, JOINT_NAMES, JointOrderError, joint_order
+
+
+@pytest.mark.parametrize("names", list(itertools.permutations(ACTUATED_JOINTS)))
+def test_every_permutation_reorders_to_the_actuated_joints(names):
+    values = [f"value of {n}" for n in names]
+    for exact in (False, True):
+        order = joint_order(names, exact=exact)
+        assert [values[i] for i in order] == [f"value of {j}" for j in ACTUATED_JOINTS]
+
+
+def test_a_larger_robot_state_is_read_unless_exact():
+    # The four DH joints hold the passive shoulder rotation beside the three actuated ones.
+    assert joint_order(JOINT_NAMES) == [0, 2, 3]
+    with pytest.raises(JointOrderError, match=r"are not \['shoulder_abduction'"):
+        joint_order(JOINT_NAMES, exact=True)
+
+
+@pytest.mark.parametrize(
+    "names, exact, message",
+    [
+        (["shoulder_abduction", "shoulder_flexion"], False, r"lack \['elbow_flexion'\]"),
+        (["shoulder_abduction", "shoulder_flexion"], True, "are not"),
+        # A repeated name in place of a missing one: the count is right, the set is not.
+        (["shoulder_abduction", "shoulder_flexion", "shoulder_flexion"], True, "are not"),
+        ([], False, "lack"),
+    ],
+)
+def test_missing_or_repeated_names_are_refused_with_the_reason(names, exact, message):
+    with pytest.raises(JointOrderError, match=message):
+        joint_order(names, exact=exact)
+
+
+def test_any_list_of_joints_can_be_asked_for():
+    assert joint_order(["a", "b", "c"], ["c", "a"]) == [2, 0]
+    assert joint_order(["b", "a"], ["a", "b"], exact=True) == [1, 0]
