@@ -43,7 +43,7 @@ a real pseudo-terminal (test/test_bridge_core.py). Behaviour (doc/protocol.md se
   without limit, the others ``ACK_ATTEMPTS`` times); a newer request of the same kind
   replaces an older one (the last glove command wins).
 - **Glove**: a command with a stamp in the future is held until that time (host clock), so
-  a glove command means the same as in simulation (exo_sim.scene.GloveSchedule); otherwise it
+  a glove command means the same as in simulation (exo_planning.glove.GloveSchedule); otherwise it
   is sent at once. The last requested glove state is sent again after a reconnection.
 - **Time stamps**: a JOINT_STATE carries the device clock (u32 us). ``ClockMapper`` maps it
   to the host clock (the node's ROS clock), so that the stamps of consecutive states are
@@ -76,6 +76,7 @@ import numpy as np
 from exo_hw_bridge import protocol as p
 from exo_hw_bridge.calibration import INT16_MAX, BridgeConfig
 from exo_hw_bridge.transport import LinkState, SerialTransport
+from exo_planning.glove import GloveSchedule
 from exo_planning.robot_model import ACTUATED_JOINTS, JointOrderError, joint_order
 
 #: Attempts of an acknowledged command (other than ESTOP) before the core gives up and logs.
@@ -331,7 +332,7 @@ class BridgeCore:
         self.host_estop = False
         self.estop_reason = ""
         self.glove_desired: bool | None = None
-        self._glove_schedule: list = []  # (due ns, closed), sorted
+        self._glove_schedule = GloveSchedule()  # host time
         # per connection
         self._opens_seen = 0
         self._link_state = transport.state
@@ -724,8 +725,7 @@ class BridgeCore:
         self._request("enable", p.Enable())
 
     def _glove_due(self, now_ns: int) -> None:
-        while self._glove_schedule and self._glove_schedule[0][0] <= now_ns:
-            _, closed = self._glove_schedule.pop(0)
+        for closed in self._glove_schedule.pop_due(now_ns):
             self._send_glove(closed)
 
     def _send_glove(self, closed: bool) -> None:
@@ -792,8 +792,7 @@ class BridgeCore:
             if at_ns is None or at_ns == 0 or at_ns <= self._stamp_clock():
                 self._send_glove(bool(closed))
             else:
-                self._glove_schedule.append((int(at_ns), bool(closed)))
-                self._glove_schedule.sort(key=lambda item: item[0])
+                self._glove_schedule.add(at_ns, closed)
 
     def estop(self, reason: str = "e-stop requested") -> Request:
         """Latch the host e-stop and send ESTOP until acknowledged. Returns the request."""

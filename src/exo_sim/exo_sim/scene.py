@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from exo_planning.glove import GloveSchedule
 from exo_planning.stamps import seconds_to_ns
 
 
@@ -44,31 +45,15 @@ def apply_scene(simulator, scene: Scene) -> None:
     simulator.set_mouth_position(scene.mouth_position)
 
 
-class GloveSchedule:
-    """Glove commands waiting for their stamp (ns of sim time), applied in stamp order.
+def apply_due_gloves(schedule: GloveSchedule, simulator) -> int:
+    """Send the simulator every glove command whose stamp has come (exo_planning.glove);
+    returns how many.
 
-    The sequencer stamps each glove command with its phase time; the simulator applies it at
-    the first control step that starts at or after that stamp, whenever the message arrived.
-    The ROS simulator node and the offline runner both use this, so they switch the glove
-    at the same step.
+    A command applies at the first control step that starts at or after its stamp, whenever
+    its message arrived; the sim node and the offline runner both step through this, so they
+    switch the glove at the same step.
     """
-
-    def __init__(self):
-        self._queue: list = []
-
-    def add(self, stamp_ns: int, closed: bool) -> None:
-        self._queue.append((int(stamp_ns), bool(closed)))
-        self._queue.sort(key=lambda item: item[0])
-
-    def clear(self) -> None:
-        self._queue.clear()
-
-    def apply_due(self, simulator) -> int:
-        """Send every command whose stamp has come to the simulator; returns how many."""
-        now_ns = seconds_to_ns(simulator.time_s)
-        applied = 0
-        while self._queue and self._queue[0][0] <= now_ns:
-            _, closed = self._queue.pop(0)
-            simulator.command_glove(closed)
-            applied += 1
-        return applied
+    due = schedule.pop_due(seconds_to_ns(simulator.time_s))
+    for closed in due:
+        simulator.command_glove(closed)
+    return len(due)

@@ -82,13 +82,14 @@ from std_srvs.srv import Trigger
 
 from exo_msgs.msg import GloveCommand, GloveState, JointCommand
 from exo_msgs.srv import InjectDisturbance, ResetSim, SetPayload
+from exo_planning.glove import GloveSchedule
 from exo_planning.qos import every_sample_qos
 from exo_planning.robot_model import ACTUATED_JOINTS, JointOrderError, joint_order, load_robot_model
 from exo_planning.spinning import shutdown_race, sigint_through_rclpy
 from exo_planning.stamps import seconds_to_ns, split_ns, stamp_to_ns
 from exo_planning.tasks import TaskError, load_task
 from exo_sim.pacing import RealTimeCap
-from exo_sim.scene import GloveSchedule, apply_scene, task_scene
+from exo_sim.scene import apply_due_gloves, apply_scene, task_scene
 from exo_sim.simulator import ExoSimulator, SimulatorError, load_sim_config
 from exo_sim.verdict import SIM_STATUS_NAME
 
@@ -526,7 +527,7 @@ class SimNode(Node):
         self._glove_schedule.add(stamp_to_ns(msg.header.stamp), msg.command == GloveCommand.CLOSE)
 
     def _apply_glove_commands(self) -> None:
-        if self._glove_schedule.apply_due(self._sim):
+        if apply_due_gloves(self._glove_schedule, self._sim):
             self._publish_glove_state(force=True)
 
     def _publish_glove_state(self, force: bool) -> None:

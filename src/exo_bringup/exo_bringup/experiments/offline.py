@@ -9,7 +9,7 @@ It executes the very code the ROS nodes execute, in the same order per control c
   exo_control.reference.ReferenceQueue the controller node uses (holding the first measured
   pose until the first segment starts);
 - the plant: exo_sim.simulator.ExoSimulator with the scene of exo_sim.scene and the glove
-  applied by exo_sim.scene.GloveSchedule at the first step at or after its stamp;
+  applied by exo_sim.scene.apply_due_gloves at the first step at or after its stamp;
 - time stamps go through the same nanosecond round trip as builtin_interfaces/Time.
 
 Trials are batched (B = number of seeds): one vectorised controller and one vectorised
@@ -43,11 +43,12 @@ import numpy as np
 from exo_control.controller import CONTROLLER_STATE_FIELDS, JointController
 from exo_control.gains import load_gains
 from exo_control.reference import ReferenceQueue, segment_from_points, spline_points_ns
+from exo_planning.glove import GloveSchedule
 from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
 from exo_planning.stamps import ns_to_seconds, seconds_to_ns
 from exo_planning.tasks import load_task
 from exo_sim.realism import draw_trials, stack_trials
-from exo_sim.scene import GloveSchedule, apply_scene, task_scene
+from exo_sim.scene import apply_due_gloves, apply_scene, task_scene
 from exo_sim.simulator import ExoSimulator, load_sim_config
 
 #: ControllerState fields recorded per step, (N, B, 3) each.
@@ -94,7 +95,7 @@ class OfflineResult:
 
 def step_times(t0: float, period_s: float, steps: int):
     """(sim times (N,) s, their integer ns (N,), ros_time of each (N,) s) of steps 0..N-1:
-    ExoSimulator.time_s = t0 + k T_s, GloveSchedule's int(round(t * 1e9)) and ros_time,
+    ExoSimulator.time_s = t0 + k T_s, apply_due_gloves's seconds_to_ns and ros_time,
     element by element the same IEEE operations as the scalar expressions."""
     sim = t0 + np.arange(steps) * period_s
     ns = np.rint(sim * 1e9).astype(np.int64)
@@ -265,7 +266,7 @@ def run_task_offline(
         payload[k] = sim.payload_kg
         if k == steps - 1:
             break
-        gloves.apply_due(sim)
+        apply_due_gloves(gloves, sim)
         measurement = sim.step(out.effort_nm)
         if progress is not None and k % every == 0:
             progress(k / steps)
@@ -297,7 +298,7 @@ def _fused_runner(ctrl, sim, reference, steps, glove_items, names, record_block,
     from .fused import FusedRunner
 
     _sim_times, sim_ns, controller_times = step_times(sim._t0, sim.control_period_s, steps)
-    # GloveSchedule.apply_due sends a command at the first step whose start is at or after its stamp.
+    # exo_sim.scene.apply_due_gloves sends a command at the first step whose start is at or after its stamp.
     glove_steps = sorted(
         {int(np.searchsorted(sim_ns, seconds_to_ns(item.stamp_s), side="left")) for item in glove_items}
     )
