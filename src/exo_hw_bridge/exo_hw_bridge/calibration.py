@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from exo_hw_bridge.protocol import PARAM_RANGE_BY_NAME
 from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
@@ -219,6 +220,13 @@ def _number(value: Any, where: str, low: float, high: float, integer: bool = Fal
     return int(value) if integer else float(value)
 
 
+def _device_param(block: Mapping, name: str) -> int:
+    """An integer device parameter of bridge.yaml's ``device`` block, in the range PARAM_SET
+    accepts (protocol.PARAM_RANGES)."""
+    r = PARAM_RANGE_BY_NAME[name]
+    return int(_number(_get(block, name, "device"), f"device.{name}", r.low, r.high, True))
+
+
 def parse_calibration(block: Mapping, command_gain_nm_per_unit) -> Calibration:
     """Calibration from bridge.yaml's ``calibration`` block and the robot model's gains."""
     where = "calibration"
@@ -271,13 +279,9 @@ def parse_bridge_config(data: Mapping, robot_model=None) -> BridgeConfig:
         control_period_us=int(
             _number(_get(db, "control_period_us", "device"), "device.control_period_us", 100, 10**6, True)
         ),
-        watchdog_timeout_ms=int(
-            _number(_get(db, "watchdog_timeout_ms", "device"), "device.watchdog_timeout_ms", 5, 1000, True)
-        ),
-        state_decimation=int(_number(_get(db, "state_decimation", "device"), "device.state_decimation", 1, 100, True)),
-        glove_min_switch_ms=int(
-            _number(_get(db, "glove_min_switch_ms", "device"), "device.glove_min_switch_ms", 0, 10000, True)
-        ),
+        watchdog_timeout_ms=_device_param(db, "watchdog_timeout_ms"),
+        state_decimation=_device_param(db, "state_decimation"),
+        glove_min_switch_ms=_device_param(db, "glove_min_switch_ms"),
         glove_off_on_estop=goe,
         heartbeat_period_s=_number(_get(db, "heartbeat_period_s", "device"), "device.heartbeat_period_s", 0.001, 1.0),
         torque_limit_counts=tuple(int(abs(v)) for v in limits),

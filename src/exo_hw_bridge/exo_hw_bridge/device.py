@@ -55,31 +55,28 @@ class DeviceError(ValueError):
 
 @dataclass(frozen=True)
 class DeviceParams:
-    """Device parameters (exo_params_t); ranges are those PARAM_SET accepts (doc section 6)."""
+    """Device parameters (exo_params_t); ranges are those PARAM_SET accepts (protocol.PARAM_RANGES)."""
 
-    watchdog_timeout_ms: int = 50  # 5..1000
-    torque_limit_counts: tuple = (4000, 4000, 2000)  # 0..32767 driver counts per joint
-    glove_min_switch_ms: int = 500  # 0..10000
-    state_decimation: int = 1  # 1..100
+    watchdog_timeout_ms: int = 50
+    torque_limit_counts: tuple = (4000, 4000, 2000)  # driver counts per joint
+    glove_min_switch_ms: int = 500
+    state_decimation: int = 1
     glove_off_on_estop: bool = True
 
     def __post_init__(self) -> None:
-        def check(name, value, low, high):
-            if isinstance(value, bool) or not isinstance(value, int | np.integer) or not low <= value <= high:
-                raise DeviceError(f"DeviceParams.{name}: {value!r} is not an integer in [{low}, {high}]")
+        def check(name, value):
+            r = p.PARAM_RANGE_BY_NAME[name]
+            if isinstance(value, bool) or not isinstance(value, int | np.integer) or not r.accepts(value):
+                raise DeviceError(f"DeviceParams.{name}: {value!r} is not an integer in [{r.low}, {r.high}]")
             return int(value)
 
-        object.__setattr__(self, "watchdog_timeout_ms", check("watchdog_timeout_ms", self.watchdog_timeout_ms, 5, 1000))
+        object.__setattr__(self, "watchdog_timeout_ms", check("watchdog_timeout_ms", self.watchdog_timeout_ms))
         limits = tuple(self.torque_limit_counts)
         if len(limits) != 3:
             raise DeviceError(f"DeviceParams.torque_limit_counts: expected 3 values, got {limits!r}")
-        object.__setattr__(
-            self, "torque_limit_counts", tuple(check("torque_limit_counts", v, 0, 32767) for v in limits)
-        )
-        object.__setattr__(
-            self, "glove_min_switch_ms", check("glove_min_switch_ms", self.glove_min_switch_ms, 0, 10000)
-        )
-        object.__setattr__(self, "state_decimation", check("state_decimation", self.state_decimation, 1, 100))
+        object.__setattr__(self, "torque_limit_counts", tuple(check("torque_limit_counts", v) for v in limits))
+        object.__setattr__(self, "glove_min_switch_ms", check("glove_min_switch_ms", self.glove_min_switch_ms))
+        object.__setattr__(self, "state_decimation", check("state_decimation", self.state_decimation))
         if not isinstance(self.glove_off_on_estop, bool | int) or self.glove_off_on_estop not in (0, 1):
             raise DeviceError(f"DeviceParams.glove_off_on_estop: expected a bool, got {self.glove_off_on_estop!r}")
         object.__setattr__(self, "glove_off_on_estop", bool(self.glove_off_on_estop))
@@ -299,26 +296,22 @@ class DeviceCore:
     def _handle_param(self, fr: p.DecodedFrame) -> None:
         m = fr.message
         prm = self.params
-        scalar = {
-            p.ParamId.WATCHDOG_TIMEOUT_MS: ("watchdog_timeout_ms", 5, 1000),
-            p.ParamId.GLOVE_MIN_SWITCH_MS: ("glove_min_switch_ms", 0, 10000),
-            p.ParamId.STATE_DECIMATION: ("state_decimation", 1, 100),
-            p.ParamId.GLOVE_OFF_ON_ESTOP: ("glove_off_on_estop", 0, 1),
-        }
-        if m.param in scalar:
-            name, low, high = scalar[m.param]
-            current = int(getattr(prm, name))
-            if m.index != 0 or not low <= m.value <= high:
+        r = p.PARAM_RANGES.get(m.param)
+        if r is None:
+            self._ack(fr, p.AckResult.UNKNOWN_PARAM, 0)
+        elif not r.per_joint:
+            current = int(getattr(prm, r.name))
+            if m.index != 0 or not r.accepts(m.value):
                 self._ack(fr, p.AckResult.BAD_VALUE, current)
                 return
-            value = bool(m.value) if name == "glove_off_on_estop" else m.value
-            self.params = replace(prm, **{name: value})
+            value = bool(m.value) if r.name == "glove_off_on_estop" else m.value
+            self.params = replace(prm, **{r.name: value})
             self._ack(fr, p.AckResult.OK, m.value)
-        elif m.param == p.ParamId.TORQUE_LIMIT:
+        else:  # TORQUE_LIMIT
             if m.index >= 3:
                 self._ack(fr, p.AckResult.BAD_VALUE, 0)
                 return
-            if not 0 <= m.value <= 32767:
+            if not r.accepts(m.value):
                 self._ack(fr, p.AckResult.BAD_VALUE, prm.torque_limit_counts[m.index])
                 return
             limits = list(prm.torque_limit_counts)
@@ -326,8 +319,6 @@ class DeviceCore:
             self.params = replace(prm, torque_limit_counts=tuple(limits))
             self.applied[m.index], _ = _clamp(self.applied[m.index], m.value)  # takes effect now
             self._ack(fr, p.AckResult.OK, m.value)
-        else:
-            self._ack(fr, p.AckResult.UNKNOWN_PARAM, 0)
 
     # -- control period ---------------------------------------------------------------
     def tick(self, now_us: int, counts: Sequence[int], hw_status: int = 0) -> None:

@@ -96,13 +96,41 @@ class AckResult(IntEnum):
 
 
 class ParamId(IntEnum):
-    """PARAM_SET.param; ranges in doc/protocol.md section 6."""
+    """PARAM_SET.param; the values each accepts are PARAM_RANGES."""
 
-    WATCHDOG_TIMEOUT_MS = 1  # 5..1000 ms, index 0
-    TORQUE_LIMIT = 2  # 0..32767 driver counts, index = joint 0..2
-    GLOVE_MIN_SWITCH_MS = 3  # 0..10000 ms, index 0
-    STATE_DECIMATION = 4  # 1..100 control periods per JOINT_STATE, index 0
-    GLOVE_OFF_ON_ESTOP = 5  # 0/1, index 0
+    WATCHDOG_TIMEOUT_MS = 1
+    TORQUE_LIMIT = 2
+    GLOVE_MIN_SWITCH_MS = 3
+    STATE_DECIMATION = 4
+    GLOVE_OFF_ON_ESTOP = 5
+
+
+@dataclass(frozen=True)
+class ParamRange:
+    """The values one device parameter accepts: an integer in [low, high]. name is the field
+    of the emulated device's DeviceParams and the key under bridge.yaml's ``device``;
+    per_joint: PARAM_SET.index is the joint 0..2 (otherwise it must be 0)."""
+
+    name: str
+    low: int
+    high: int
+    per_joint: bool = False
+
+    def accepts(self, value: int) -> bool:
+        return self.low <= value <= self.high
+
+
+#: The one table of device parameter ranges (doc/protocol.md section 6; the firmware's
+#: exo_core.c checks the same bounds, which the shared "parameters" scenario tests).
+PARAM_RANGES = {
+    ParamId.WATCHDOG_TIMEOUT_MS: ParamRange("watchdog_timeout_ms", 5, 1000),  # ms
+    ParamId.TORQUE_LIMIT: ParamRange("torque_limit_counts", 0, 32767, per_joint=True),  # driver counts
+    ParamId.GLOVE_MIN_SWITCH_MS: ParamRange("glove_min_switch_ms", 0, 10000),  # ms
+    ParamId.STATE_DECIMATION: ParamRange("state_decimation", 1, 100),  # control periods per JOINT_STATE
+    ParamId.GLOVE_OFF_ON_ESTOP: ParamRange("glove_off_on_estop", 0, 1),  # 0/1
+}
+#: The same table by name.
+PARAM_RANGE_BY_NAME = {r.name: r for r in PARAM_RANGES.values()}
 
 
 class ProtocolError(Exception):
