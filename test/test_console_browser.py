@@ -631,10 +631,13 @@ def test_plots_stream_at_frame_rate_without_falling_behind(system, pages):
     # The page's own script takes at most half of each animation period (it does not slow the
     # browser down).
     assert best["draw_ms"] < 0.5 * 1000.0 / best["raf"], best
-    # Frames are not queued anywhere: a queue makes the lag grow to seconds. The page takes a
-    # frame when its main thread is free, which a loaded browser gives once per animation
-    # frame: within 250 ms, or 3 of its animation periods when those are longer (10/s: 300 ms).
-    assert best["lag_p95"] < max(250.0, 3 * 1000.0 / best["raf"]), best
+    # Frames are not queued anywhere. A queue makes the lag grow to seconds: the server sends
+    # about 30 frames/s; a queue that a starved page drained at one frame per animation frame
+    # (8-16/s) would grow by 0.5 s or more per second of the window. Without a queue the page takes a
+    # frame when its main thread is free: the slowest p95 measured on this machine kind is 303
+    # ms, and 3.9 animation periods (257.5 ms at 15/s; docs/benchmarks.md, "Operator
+    # console"). Bound: 400 ms (a third above 303 ms) or 5 animation periods, far below a queue.
+    assert best["lag_p95"] < max(400.0, 5 * 1000.0 / best["raf"]), best
     # the page's newest sample is the system's newest state (data time, s): no backlog
     assert abs(newest_page_t - newest_ros[5]) < 0.5, (newest_page_t, newest_ros[5])
     # the other page received the same history
