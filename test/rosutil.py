@@ -13,8 +13,16 @@ ROOT = Path(__file__).resolve().parent.parent
 PEERS = ROOT / "test" / "peers"  # the test-only peer processes
 
 
+def child_env(env: dict | None = None) -> dict:
+    """This process's environment with env's entries over it; an entry of None removes that
+    variable."""
+    merged = {**os.environ, **(env or {})}
+    return {k: v for k, v in merged.items() if v is not None}
+
+
 class Process:
-    """A child process with its output captured to a file, stopped with SIGINT then SIGKILL."""
+    """A child process with its output captured to a file, stopped with SIGINT then SIGKILL.
+    env: see child_env."""
 
     def __init__(self, args, name: str, log_dir: Path, env: dict | None = None):
         self.name = name
@@ -24,7 +32,7 @@ class Process:
             [str(a) for a in args],
             stdout=self._log,
             stderr=subprocess.STDOUT,
-            env={**os.environ, **(env or {})},
+            env=child_env(env),
             start_new_session=True,
         )
 

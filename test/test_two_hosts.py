@@ -21,7 +21,7 @@ import sys
 
 import pytest
 
-from rosutil import Process, poll_until
+from rosutil import Process, child_env, poll_until
 
 pytestmark = pytest.mark.ros
 
@@ -79,8 +79,13 @@ def _in(ns: str, *cmd) -> list:
 
 
 #: What a second machine is configured with (README, "DDS on one machine, and talking to
-#: another"), plus UDP only (see the module docstring).
-NETWORK_ENV = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET", "FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"}
+#: another"), plus UDP only (see the module docstring), without tools/env.sh's loopback
+#: profile.
+NETWORK_ENV = {
+    "ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET",
+    "FASTDDS_BUILTIN_TRANSPORTS": "UDPv4",
+    "FASTRTPS_DEFAULT_PROFILES_FILE": None,
+}
 
 
 def _rx_bytes(ns: str, dev: str) -> int:
@@ -135,7 +140,7 @@ def two_host_run(hosts, tmp_path_factory):
             capture_output=True,
             text=True,
             timeout=RUN_TIMEOUT_S,
-            env={**os.environ, **env},
+            env=child_env(env),
         )
         assert chair_run.returncode == 0, f"exo run on the chair failed:\n{chair_run.stdout}\n{chair_run.stderr}"
         # The console heard the sequencer's last status over the link.

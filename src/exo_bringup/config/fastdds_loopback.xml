@@ -1,0 +1,40 @@
+<?xml version="1.0" encoding="UTF-8" ?>
+<!--
+  The stack's DDS transport on one machine (Fast DDS, the Jazzy default rmw): UDPv4 on the
+  loopback interface only, no shared memory. tools/env.sh selects it, with
+  ROS_AUTOMATIC_DISCOVERY_RANGE=SYSTEM_DEFAULT: under LOCALHOST rmw_fastrtps adds transports
+  of its own, shared memory among them. Why no shared memory: before a process first sends to
+  another's port, that transport checks the port's health, and the check can sleep a third of
+  its 1000 ms timeout inside publish(), which stops a control loop for 333 ms
+  (docs/design-decisions.md, "DDS transport").
+-->
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <transport_descriptors>
+    <transport_descriptor>
+      <transport_id>exo_loopback_udp</transport_id>
+      <type>UDPv4</type>
+      <interfaceWhiteList>
+        <address>127.0.0.1</address>
+      </interfaceWhiteList>
+      <!-- participants of one domain on this machine that discovery probes for (rmw_fastrtps's LOCALHOST value) -->
+      <maxInitialPeersRange>32</maxInitialPeersRange>
+    </transport_descriptor>
+  </transport_descriptors>
+  <participant profile_name="exo_loopback" is_default_profile="true">
+    <rtps>
+      <builtin>
+        <initialPeersList>
+          <locator>
+            <udpv4>
+              <address>127.0.0.1</address>
+            </udpv4>
+          </locator>
+        </initialPeersList>
+      </builtin>
+      <userTransports>
+        <transport_id>exo_loopback_udp</transport_id>
+      </userTransports>
+      <useBuiltinTransports>false</useBuiltinTransports>
+    </rtps>
+  </participant>
+</profiles>
