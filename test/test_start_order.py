@@ -37,8 +37,7 @@ TIME_SCALE = 0.2
 @pytest.mark.xfail(
     strict=False,
     reason="open: a 0.33 s stall of the loop when a process joins (docs/benchmarks.md, 'Gaps when a "
-    "process joins') let the arm fall and latch a velocity trip (1 of 6 orders in a fresh-clone run) under "
-    "shared memory; the loopback UDPv4 transport removes that stall, and the orders are not yet proven on it",
+    "process joins') can let the arm fall at start and latch a velocity trip (1 of 6 orders in a fresh-clone run)",
 )
 @pytest.mark.parametrize("order", list(itertools.permutations(NODES)), ids=lambda o: "-then-".join(o))
 def test_any_start_order_reaches_an_accepted_goal(ros_node, tmp_path, order):

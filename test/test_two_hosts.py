@@ -79,8 +79,8 @@ def _in(ns: str, *cmd) -> list:
 
 
 #: What a second machine is configured with (README, "DDS on one machine, and talking to
-#: another"), plus UDP only (see the module docstring), without tools/env.sh's loopback
-#: profile.
+#: another"), plus UDP only (see the module docstring), without the loopback profile a
+#: caller may have chosen (README, same section).
 NETWORK_ENV = {
     "ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET",
     "FASTDDS_BUILTIN_TRANSPORTS": "UDPv4",
