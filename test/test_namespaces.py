@@ -90,4 +90,8 @@ def test_no_message_crosses_between_the_stacks(two_stacks, namespace, task):
     states = {stamp_s(m.header) for m in by_topic[f"{ns}/joint_states"]}
     commands = [stamp_s(m.header) for m in by_topic[f"{ns}/exo/joint_commands"]]
     assert commands and all(t in states for t in commands), "a command answers a state this plant never sent"
-    assert np.all(np.diff(commands) > 0.0), "commands of two controllers are interleaved"
+    # The lockstep simulator repeats its first state until a command answers it, and a
+    # controller whose reader matched late answers the repeat too (sim_node,
+    # FIRST_STATE_REPEAT_S): the first stamp may be answered more than once, no other.
+    later = np.array(commands)[np.array(commands) != commands[0]]
+    assert np.all(np.diff(later) > 0.0) and np.all(later > commands[0]), "commands of two controllers are interleaved"
