@@ -77,7 +77,7 @@ from exo_hw_bridge import protocol as p
 from exo_hw_bridge.calibration import INT16_MAX, BridgeConfig
 from exo_hw_bridge.transport import LinkState, SerialTransport
 from exo_planning.glove import GloveSchedule
-from exo_planning.robot_model import ACTUATED_JOINTS, JointOrderError, joint_order
+from exo_planning.robot_model import ACTUATED_JOINTS, JointOrderError, values_in_joint_order
 
 #: Attempts of an acknowledged command (other than ESTOP) before the core gives up and logs.
 ACK_ATTEMPTS = 10
@@ -249,12 +249,9 @@ def order_efforts(names: Sequence[str], efforts: Sequence[float]) -> np.ndarray:
     """Efforts (N m) given per name -> (3,) in ACTUATED_JOINTS order; BridgeError if the names
     are not exactly the actuated joints, the lengths differ or a value is not finite."""
     try:
-        order = joint_order(names, exact=True)
+        out = values_in_joint_order(names, efforts, quantity="efforts")
     except JointOrderError as exc:
         raise BridgeError(str(exc)) from None
-    if len(efforts) != len(order):
-        raise BridgeError(f"{len(efforts)} efforts for {len(order)} joints")
-    out = np.array([efforts[i] for i in order], dtype=float)
     if not np.all(np.isfinite(out)):
         raise BridgeError(f"non-finite effort {out.tolist()}")
     return out

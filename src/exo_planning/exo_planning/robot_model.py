@@ -61,6 +61,23 @@ def joint_order(names, joints=ACTUATED_JOINTS, *, exact: bool = False) -> list[i
     return [names.index(j) for j in joints]
 
 
+class JointCountError(JointOrderError):
+    """The joint names are right, but there is not one value per name."""
+
+
+def values_in_joint_order(names, values, joints=ACTUATED_JOINTS, quantity: str = "values") -> np.ndarray:
+    """Values given one per name (a JointCommand's efforts, a request's positions) as a float
+    array in the order of ``joints``; ``names`` must be ``joints`` in some order, each once.
+
+    JointOrderError for wrong names, JointCountError for a count that is not one per name; the
+    message counts the ``quantity``. Finiteness is the caller's rule.
+    """
+    order = joint_order(names, joints, exact=True)
+    if len(values) != len(order):
+        raise JointCountError(f"{len(values)} {quantity} for {len(order)} joints")
+    return np.array([values[i] for i in order], dtype=float)
+
+
 def config_dir() -> Path:
     """The folder holding robot.yaml, users/ and tasks/ (source tree or install share)."""
     if (CONFIG_DIR / "robot.yaml").exists():

@@ -40,3 +40,16 @@ def test_missing_or_repeated_names_are_refused_with_the_reason(names, exact, mes
 def test_any_list_of_joints_can_be_asked_for():
     assert joint_order(["a", "b", "c"], ["c", "a"]) == [2, 0]
     assert joint_order(["b", "a"], ["a", "b"], exact=True) == [1, 0]
+
+
+def test_values_in_joint_order_reorders_and_names_a_wrong_count():
+    from exo_planning.robot_model import JointCountError, values_in_joint_order
+
+    names = ["elbow_flexion", "shoulder_abduction", "shoulder_flexion"]
+    assert values_in_joint_order(names, [3, 1, 2]).tolist() == [1.0, 2.0, 3.0]
+    with pytest.raises(JointCountError, match="2 efforts for 3 joints"):
+        values_in_joint_order(names, [1.0, 2.0], quantity="efforts")
+    # Wrong names are found before the count, and are not a count error.
+    with pytest.raises(JointOrderError, match="are not") as refused:
+        values_in_joint_order(names[:2], [1.0])
+    assert not isinstance(refused.value, JointCountError)

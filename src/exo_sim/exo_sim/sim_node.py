@@ -84,7 +84,13 @@ from exo_msgs.msg import GloveCommand, GloveState, JointCommand
 from exo_msgs.srv import InjectDisturbance, ResetSim, SetPayload
 from exo_planning.glove import GloveSchedule
 from exo_planning.qos import every_sample_qos
-from exo_planning.robot_model import ACTUATED_JOINTS, JointOrderError, joint_order, load_robot_model
+from exo_planning.robot_model import (
+    ACTUATED_JOINTS,
+    JointCountError,
+    JointOrderError,
+    load_robot_model,
+    values_in_joint_order,
+)
 from exo_planning.spinning import shutdown_race, sigint_through_rclpy
 from exo_planning.stamps import seconds_to_ns, split_ns, stamp_to_ns
 from exo_planning.tasks import TaskError, load_task
@@ -126,12 +132,9 @@ def per_joint(names, values, what: str) -> np.ndarray:
     ValueError with the reason for unknown, missing or repeated names or a wrong count.
     """
     try:
-        order = joint_order(list(names) or ACTUATED_JOINTS, exact=True)
+        return values_in_joint_order(list(names) or ACTUATED_JOINTS, values)
     except JointOrderError as exc:
         raise ValueError(f"{what}: {exc}") from None
-    if len(values) != len(order):
-        raise ValueError(f"{what}: {len(values)} values for {len(order)} joints")
-    return np.array([values[i] for i in order], dtype=float)
 
 
 class SimNode(Node):
@@ -463,17 +466,15 @@ class SimNode(Node):
         """
         kind, reason, effort = "", "", None
         try:
-            order = joint_order(msg.name, exact=True)
+            effort = values_in_joint_order(msg.name, msg.effort, quantity="efforts")
+        except JointCountError as exc:
+            kind, reason = "length", str(exc)
         except JointOrderError as exc:
             kind, reason = "names", str(exc)
         else:
-            if len(msg.effort) != len(order):
-                kind, reason = "length", f"{len(msg.effort)} efforts for {len(order)} joints"
-            else:
-                effort = np.array([msg.effort[i] for i in order], dtype=float)
-                # The simulator's own test (CommandError): a sum overflowing to inf is refused too.
-                if not (np.all(np.isfinite(effort)) and math.isfinite(float(effort.sum()))):
-                    kind, reason = "non-finite", f"non-finite effort {effort.tolist()}"
+            # The simulator's own test (CommandError): a sum overflowing to inf is refused too.
+            if not (np.all(np.isfinite(effort)) and math.isfinite(float(effort.sum()))):
+                kind, reason = "non-finite", f"non-finite effort {effort.tolist()}"
         if reason:
             self._counts["rejected_commands"] += 1
             self._log_rejection(
