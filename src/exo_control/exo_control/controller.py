@@ -19,7 +19,10 @@ N m too (command gain * u_eq, command gain * u_s).
 Bumpless transfer: any change of controller kind, gravity mode or gains, a re-base, and the
 start-up begin a linear crossfade over transfer_time_s from the last torque sent to the new
 configuration's torque: effort = tau_from + a (tau_new - tau_from), a = (t - t_switch) /
-transfer_time_s in [0, 1]. Integral re-seeding alone cannot do it (leaving FSMC drops a
+transfer_time_s in [0, 1]. At start-up no torque has been sent: tau_from is the model's full
+holding torque tau_g(q) (eq. 23, every segment) at the first measured pose, the torque that
+keeps a resting arm where it rests (from zero, the arm sags under its own weight while the
+law fades in). Integral re-seeding alone cannot do it (leaving FSMC drops a
 switching term of up to rho; a gravity-mode change moves tau_g by several N m). In addition,
 entering "smc"/"fsmc" from "pd" re-seeds the integral so that S = 0 at the switch: the
 integral has wound up unused under PD, and S = 0 makes the new switching term start at 0.
@@ -467,7 +470,10 @@ class JointController:
         q_d, _ = self._sample_reference(t, q_valid)
         self._law.reset(q_d if np.all(np.isfinite(q_d)) else q_valid, q_valid)
         if self._transfer > 0.0:
-            self._ramp_from = self._last_effort.copy()
+            # At start-up nothing has been sent yet: the crossfade begins at the torque that
+            # holds the resting arm (the model's full tau_g at the measured pose), not at
+            # zero, so the arm does not sag under its weight while the law fades in.
+            self._ramp_from = self._last_effort.copy() if self._started else self._gravity_model.torque(q_valid, "full")
             self._ramp_start = t - self._law.sampling_time_s
         self._started = True
         self._rebase_pending = False

@@ -177,6 +177,27 @@ def test_mode_switch_is_bumpless(start, change):
     )
 
 
+@pytest.mark.parametrize("gravity", ["none", "partial", "full"])
+def test_start_up_crossfades_from_the_holding_torque(gravity):
+    transfer = 0.2
+    ctrl = make(controller="fsmc", gravity=gravity, transfer_time_s=transfer)
+    plant = Plant(POSE)  # at rest, the model's own gravity, no payload
+    hold = gravity_torque(POSE, MODEL, "full")  # eq. 23, every segment: what keeps the arm still
+    first = run(ctrl, plant, 0.0, 1)[0]
+    new = first.equivalent_control + first.switching_control + first.gravity_torque
+    # Nothing has been sent before the first cycle: the crossfade starts at the holding
+    # torque and moves T_s / transfer_time of the way to the law's torque.
+    np.testing.assert_allclose(first.effort_nm, hold + (TS / transfer) * (new - hold), rtol=1e-9, atol=1e-12)
+    if gravity == "full":
+        # The law itself holds this plant (its gravity is the model's): the arm does not move
+        # while the law fades in. 1e-9 rad: the rounding of tau_g - tau_g over 100 steps; an
+        # unsupported share of the weight would move the elbow at tau_g / J = 39 rad/s^2 (a
+        # fade from zero torque moves this plant's joints 0.04 / 0.15 / 0.09 rad).
+        outs = run(ctrl, plant, TS, int(transfer / TS))
+        drift = np.max(np.abs(np.array([out.position for out in outs]) - POSE))
+        assert drift < 1e-9, drift
+
+
 def test_entering_fsmc_from_pd_reseeds_the_surface_to_zero():
     ctrl = make(controller="pd")
     plant = Plant(POSE, payload_nm=np.array([0.8, 1.5, 0.6]))
