@@ -105,6 +105,9 @@ GLOVE_STATE_PERIOD_S = 0.1
 #: 2 ms): enough for the scheduling stalls of a loaded machine (seen: 40-100 ms on 2 shared
 #: cores), small enough that a suspended process does not flood the controller with states.
 MAX_CATCH_UP_STEPS = 50
+#: realtime: a tick this many periods late or more is logged (20 ms at 2 ms: the controller
+#: has been out of the loop long enough for the arm to move under the command in force).
+STALL_LOG_STEPS = 10
 #: realtime, before a controller connects: period of the resting state's publication, s.
 #: Half the controller's default watchdog_timeout_s (0.1 s), so a controller started
 #: meanwhile is fed often enough not to trip its watchdog; 20 Hz instead of 500 Hz.
@@ -510,6 +513,13 @@ class SimNode(Node):
 
     def _realtime_tick(self):
         due = int((time.monotonic() - self._wall_start) / self._period) - self._rt_periods
+        if due >= STALL_LOG_STEPS:
+            self.get_logger().warning(
+                f"realtime: this tick came {due * self._period * 1e3:.0f} ms late: "
+                f"{min(due, MAX_CATCH_UP_STEPS)} steps taken at once with the command in force "
+                f"(t = {self._sim.time_s:.3f} s)",
+                throttle_duration_sec=1.0,
+            )
         if due > MAX_CATCH_UP_STEPS:  # the process stalled: skip the lost wall time
             self._counts["overruns"] += due - MAX_CATCH_UP_STEPS
             self._rt_periods += due - MAX_CATCH_UP_STEPS
