@@ -5,7 +5,8 @@ where a goal is accepted without a manual reset; the task then stops on a cancel
 
 A node is started once the previous one is in the graph, then PAUSE_S later: the arm must
 not fall, trip or fault while the loop is incomplete (exo_sim rests until a controller
-answers; the controller holds; the sequencer waits for the controller's latched totals).
+answers; the controller starts from the torque that holds the resting arm and holds; the
+sequencer waits for the controller's latched totals).
 The DDS transport is the stack's (tools/env.sh, UDPv4 on loopback): with Fast DDS's shared
 memory a node joining the running loop can stop a loop process for 333 ms, and the arm falls
 (docs/design-decisions.md, "DDS transport").
@@ -37,12 +38,6 @@ PAUSE_S = 1.0
 TIME_SCALE = 0.2
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="open: with the loopback transport the 0.33 s join stall is gone (12 of 12 orders passed in two runs), "
-    "but a fresh-clone run still had one order fail: exo_sim started last into a waiting controller tripped on "
-    "elbow speed 0.16 s after the controller connected (issue 14 item 6)",
-)
 @pytest.mark.parametrize("order", list(itertools.permutations(NODES)), ids=lambda o: "-then-".join(o))
 def test_any_start_order_reaches_an_accepted_goal(ros_node, tmp_path, order):
     from rclpy.action import ActionClient
