@@ -13,6 +13,8 @@ PY := $(VENV)/bin/python
 SYSTEM_ROS := $(wildcard /opt/ros/jazzy/setup.bash)
 ENV := source $(ROOT)/tools/env.sh
 PKG_SOURCES := $(shell find src -type f \( -name '*.py' -o -name '*.msg' -o -name '*.srv' -o -name '*.action' -o -name '*.xml' -o -name '*.txt' -o -name '*.yaml' -o -name '*.cfg' -o -name '*.json' -o -name '*.md' \) -not -path '*/__pycache__/*' 2>/dev/null)
+# The firmware core is compiled into exo_hw_bridge (its emulated device runs it).
+FIRMWARE_SOURCES := $(wildcard firmware/core/*.[ch] firmware/host/*.[ch])
 
 .PHONY: setup build test lint format demo freeze clean firmware-tools browser bench
 
@@ -37,7 +39,7 @@ endif
 # colcon is incremental, but even a no-op build costs seconds: rebuild only when a package
 # file changed. `python -m colcon`: the console scripts get the venv's python, which has the
 # pip packages, also where the system's /usr/bin/colcon comes first (a full ROS install).
-install/.built: $(VENV)/.deps-installed $(PKG_SOURCES)
+install/.built: $(VENV)/.deps-installed $(PKG_SOURCES) $(FIRMWARE_SOURCES)
 	$(ENV) && python -m colcon build --base-paths src --event-handlers console_cohesion- summary- $(COLCON_ARGS)
 	touch $@
 

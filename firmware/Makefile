@@ -1,7 +1,9 @@
 # Firmware of the exoskeleton's Arduino Due: portable C99 core + host tests + Cortex-M3 build.
 #
 #   make test    host build (gcc, ASan + UBSan) and run of firmware/test/ against the shared
-#                vectors in src/exo_hw_bridge/test_vectors/ (last line "N passed, M failed")
+#                vectors in src/exo_hw_bridge/test_vectors/ (last line "N passed, M failed");
+#                the host-only access functions (host/exo_host.c, which the emulated device
+#                calls through ctypes) are compiled and linked into it too
 #   make cross   arm-none-eabi-gcc -mcpu=cortex-m3 -mthumb -Os build of the core into a
 #                static library, a newlib link check, and the object sizes
 #   make all     both;  make clean  removes build/
@@ -19,6 +21,7 @@ BUILD := build
 CORE_SRC := core/exo_protocol.c core/exo_core.c
 CORE_HDR := core/exo_protocol.h core/exo_core.h
 TEST_SRC := test/test_main.c
+HOST_SRC := host/exo_host.c host/exo_host.h
 VECTORS_DIR := ../src/exo_hw_bridge/test_vectors
 
 WARN := -Wall -Wextra -Werror -Wshadow -Wconversion -Wsign-conversion -Wstrict-prototypes -Wmissing-prototypes
@@ -32,8 +35,8 @@ ARM_OBJ := $(patsubst core/%.c,$(BUILD)/arm/%.o,$(CORE_SRC))
 
 all: test cross
 
-$(BUILD)/host/exo_test: $(TEST_SRC) $(CORE_SRC) $(CORE_HDR) | $(BUILD)/host
-	$(CC) $(HOST_CFLAGS) -Icore -o $@ $(TEST_SRC) $(CORE_SRC)
+$(BUILD)/host/exo_test: $(TEST_SRC) $(CORE_SRC) $(CORE_HDR) $(HOST_SRC) | $(BUILD)/host
+	$(CC) $(HOST_CFLAGS) -Icore -Ihost -o $@ $(TEST_SRC) $(CORE_SRC) host/exo_host.c
 
 test: $(BUILD)/host/exo_test
 	./$(BUILD)/host/exo_test $(VECTORS_DIR)

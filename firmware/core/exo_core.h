@@ -6,8 +6,9 @@
  * writes the outputs (exo_core_t.applied, motors_enabled, glove_on) to the hardware and
  * sends what exo_core_tx_read() returns. Semantics (state machine, watchdog, e-stop
  * latch, torque limits, glove switching, fault flags): src/exo_hw_bridge/doc/protocol.md.
- * The Python emulation (exo_hw_bridge/device.py, DeviceCore) implements the same rules
- * and both replay test_vectors/scenarios.txt to the same transcript.
+ * The emulated device runs this core too, built from these sources as a host library
+ * (firmware/host/exo_host.c adds its access functions; exo_hw_bridge/firmware_core.py
+ * calls it through ctypes); test_vectors/scenarios.txt records its transcript.
  *
  * Not reentrant: call all functions from one context (the sketch calls them from loop()).
  */

@@ -4,8 +4,8 @@
  * Usage: exo_test <vectors dir>   (src/exo_hw_bridge/test_vectors)
  *  1. the shared codec vectors (vectors.txt): CRC, COBS, every valid frame byte for byte
  *     in both directions, every invalid frame rejected with the expected error kind;
- *  2. the shared device scenarios (scenarios.txt): the core, driven by the same inputs as
- *     the Python DeviceCore, must queue exactly the same bytes and set the same outputs;
+ *  2. the shared device scenarios (scenarios.txt, recorded from this core as the emulated
+ *     device runs it): the core must queue exactly the same bytes and set the same outputs;
  *  3. behaviour tests of the core: watchdog, e-stop latch, torque limits, glove
  *     switching, parameters, hardware faults, velocity, transmit queue;
  *  4. a decoder fuzz run (10^6 noise bytes with valid frames interleaved).

@@ -17,8 +17,8 @@ without hardware: the bridge opens PATH exactly as it opens /dev/ttyACM0. Not a 
   link is removed (only if it still points at this process's pty), so the host sees the
   port disappear as when a USB cable is pulled; a new process on the same PATH is the cable
   plugged back in (a rebooted device).
-- **Device**: exo_hw_bridge.device.EmulatedDevice (DeviceCore: the firmware's logic, byte
-  for byte) with the boot defaults of the firmware (the host sends bridge.yaml's
+- **Device**: exo_hw_bridge.device.EmulatedDevice around the firmware's own core
+  (exo_core.c, built as a host library: exo_hw_bridge.firmware_core) with the boot defaults of the firmware (the host sends bridge.yaml's
   parameters after connecting, as it does to the real board).
 - **Plant**: exo_sim.simulator.ExoSimulator with sim.yaml's realism (``--sim-config``, like
   the sim node's ``sim_config``; the same object and configuration as the offline runner and
@@ -34,7 +34,7 @@ without hardware: the bridge opens PATH exactly as it opens /dev/ttyACM0. Not a 
   enable on, physics runs continuously (a later disable or e-stop lets the arm drop).
 - **Real time**: one control period per ``--control-period`` of the monotonic clock. Each
   tick: read what the host sent, EmulatedDevice.step() (plant advanced one period under the
-  torque in effect, encoders read, DeviceCore ticked), write the queued frames. Between
+  torque in effect, encoders read, the core ticked), write the queued frames. Between
   ticks the process waits in select() on the pty and feeds commands to the core as they
   arrive (the firmware applies a command on receipt). Timing of the torque: step() runs at
   the end of each period and the simulator delays the actuator by one sample (sim.yaml

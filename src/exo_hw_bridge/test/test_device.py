@@ -1,5 +1,6 @@
-"""The emulated device: DeviceCore parity with the firmware, and EmulatedDevice + SerialTransport
-over a real pseudo-terminal pair (pty.openpty, pyserial on os.ttyname(slave))."""
+"""The emulated device: the firmware core (exo_core.c through ctypes) against the recorded
+scenarios, and EmulatedDevice + SerialTransport over a real pseudo-terminal pair (pty.openpty,
+pyserial on os.ttyname(slave))."""
 
 from __future__ import annotations
 
@@ -124,7 +125,7 @@ def _load_generator():
 
 
 def test_scenarios_file_is_current():
-    """scenarios.txt (replayed by `make -C firmware test` against exo_core.c) is DeviceCore's output."""
+    """scenarios.txt (replayed by `make -C firmware test` against exo_core.c) is the firmware core's output."""
     lines = (VECTORS_DIR / "scenarios.txt").read_text(encoding="ascii").splitlines()
     assert lines == _load_generator().build_lines()
     assert sum(line.startswith("scenario ") for line in lines) >= 10
@@ -143,7 +144,7 @@ def test_scenarios_replay_on_a_fresh_core():
         if kind == "scenario":
             wd, l0, l1, l2, gms, dec, goe = (int(v) for v in f["params"].split(","))
             params = d.DeviceParams(wd, (l0, l1, l2), gms, dec, bool(goe))
-            core = d.DeviceCore(params, int(f["build_id"]), int(f["period_us"]), int(f["t"]))
+            core = d.FirmwareCore(params, int(f["build_id"]), int(f["period_us"]), int(f["t"]))
         elif kind == "rx":
             core.rx(bytes.fromhex(f["wire"]), int(f["t"]))
         elif kind == "tick":
@@ -159,8 +160,55 @@ def test_scenarios_replay_on_a_fresh_core():
     assert checked > 700
 
 
+def test_the_emulated_device_runs_the_firmware_core():
+    """The device logic is exo_core.c itself (the library built from firmware/core), and the
+    host codec's enumerations are the C header's."""
+    from exo_hw_bridge import firmware_core as fc
+
+    device = d.EmulatedDevice(lambda tau, dt: (np.zeros(3), np.zeros(3)), c.load_calibration())
+    assert isinstance(device.core, fc.FirmwareCore)
+    assert not hasattr(d, "DeviceCore")
+    for mode in p.Mode:
+        assert fc.firmware_constant(f"MODE_{mode.name}") == mode.value
+    for flag in p.Fault:
+        assert fc.firmware_constant(f"FAULT_{flag.name}") == flag.value
+    assert fc.FW_VERSION == (1, 0, 0)
+    with pytest.raises(KeyError, match="unknown name"):
+        fc.firmware_constant("NO_SUCH_CONSTANT")
+
+
+def test_param_ranges_of_the_host_are_the_firmware_s():
+    """protocol.PARAM_RANGES (which the bridge and DeviceParams check) is what exo_core.c
+    accepts: each bound is acked OK, one past it BAD_VALUE, and a per-joint parameter takes
+    the joint indices 0-2 only (the others index 0 only)."""
+    from exo_hw_bridge import firmware_core as fc
+
+    core = fc.FirmwareCore()
+    core.tx_read()
+    decoder = p.FrameDecoder("device_to_host")
+    seq = 0
+
+    def result(param, index, value):
+        nonlocal seq
+        seq += 1
+        core.rx(p.encode(p.ParamSet(int(param), index, value), seq), 0)
+        (ack,) = [f.message for f in decoder.feed(core.tx_read()) if f.msg_type == p.MsgType.ACK]
+        assert ack.acked_seq == seq
+        return p.AckResult(ack.result)
+
+    for param, r in p.PARAM_RANGES.items():
+        indices = range(3) if r.per_joint else [0]
+        for index in indices:
+            assert result(param, index, r.low) == p.AckResult.OK, (param, index)
+            assert result(param, index, r.high) == p.AckResult.OK, (param, index)
+            assert result(param, index, r.low - 1) == p.AckResult.BAD_VALUE, (param, index)
+            assert result(param, index, r.high + 1) == p.AckResult.BAD_VALUE, (param, index)
+        assert result(param, 3 if r.per_joint else 1, r.low) == p.AckResult.BAD_VALUE, param
+    assert result(max(p.PARAM_RANGES) + 1, 0, 0) == p.AckResult.UNKNOWN_PARAM
+
+
 def test_core_refuses_bad_inputs_without_state_change():
-    core = d.DeviceCore()
+    core = d.FirmwareCore()
     before = core.tx_read()
     assert p.FrameDecoder().feed(before)[0].msg_type == p.MsgType.FIRMWARE_VERSION
     with pytest.raises(d.DeviceError, match="int32"):
