@@ -101,6 +101,17 @@ LOG_INFO, LOG_WARN, LOG_ERROR = "info", "warn", "error"
 LEVEL_OK, LEVEL_WARN, LEVEL_ERROR = 0, 1, 2
 
 
+@dataclass
+class SentTorque:
+    """A TORQUE_CMD the bridge wrote: when (host steady clock, s), the stamp of the state it
+    answers (ns; None for a command not computed from a state), and whether a JOINT_STATE
+    naming it as the last command has come back (its round trip is counted once)."""
+
+    sent_at_s: float
+    answers_stamp_ns: int | None
+    acknowledged: bool = False
+
+
 class BridgeError(ValueError):
     """Bad input to the bridge (command shape, names, NaN/inf, bad option); nothing was sent or changed."""
 
@@ -353,7 +364,7 @@ class BridgeCore:
         self._stale = True
         self._last_command_at: float | None = None
         # seq -> [monotonic send time, stamp of the state it answered (or None), rtt measured]
-        self._torque_sent: OrderedDict = OrderedDict()
+        self._torque_sent: OrderedDict[int, SentTorque] = OrderedDict()  # by TORQUE_CMD seq
         self._state_rx: OrderedDict = OrderedDict()  # stamp ns -> monotonic read time
         self._prev_state_stamp: int | None = None
         self._prev_state_us: int | None = None
@@ -541,15 +552,20 @@ class BridgeCore:
         self.last_state_at = now
         self._note_device_mode(m.mode, m.faults, events)
         sent = self._torque_sent.get(m.last_command_seq)
-        if sent is not None and not sent[2]:
-            sent[2] = True
-            self._window["rtt"].append(now - sent[0])
+        if sent is not None and not sent.acknowledged:
+            sent.acknowledged = True
+            self._window["rtt"].append(now - sent.sent_at_s)
         stamp = self.mapper.map(m.device_time_us, rx_ns)
         # Command delay at the device: the command in force at this tick answered which state?
         step_us = self.config.device.control_period_us * self.config.device.state_decimation
         consecutive = self._prev_state_us is not None and ((m.device_time_us - self._prev_state_us) & _U32) == step_us
-        if sent is not None and sent[1] is not None and self._prev_state_stamp is not None and consecutive:
-            periods = (stamp - sent[1]) / self.period_ns
+        if (
+            sent is not None
+            and sent.answers_stamp_ns is not None
+            and self._prev_state_stamp is not None
+            and consecutive
+        ):
+            periods = (stamp - sent.answers_stamp_ns) / self.period_ns
             self._window["delay"].append(periods)
             whole = round(periods)
             bin_index = 0
@@ -557,7 +573,7 @@ class BridgeCore:
                 if whole >= low:
                     bin_index = i
             self.delay_histogram[bin_index] += 1
-            if sent[1] >= self._prev_state_stamp:
+            if sent.answers_stamp_ns >= self._prev_state_stamp:
                 self.counters["ticks_on_time"] += 1
             else:
                 self.counters["ticks_late"] += 1
@@ -771,7 +787,7 @@ class BridgeCore:
             seq = self.transport.send(p.TorqueCommand(tuple(int(c) for c in counts)))
             if seq is None:
                 return False
-            self._torque_sent[seq] = [now, None if answers_stamp_ns is None else int(answers_stamp_ns), False]
+            self._torque_sent[seq] = SentTorque(now, None if answers_stamp_ns is None else int(answers_stamp_ns))
             while len(self._torque_sent) > HISTORY:
                 self._torque_sent.popitem(last=False)
             self.counters["commands_sent"] += 1

@@ -271,9 +271,9 @@ def parse_bridge_config(data: Mapping, robot_model=None) -> BridgeConfig:
         stale_timeout_s=_number(_get(lb, "stale_timeout_s", "link"), "link.stale_timeout_s", 0.001, 10),
     )
     db = _get(data, "device", "bridge.yaml")
-    goe = _get(db, "glove_off_on_estop", "device")
-    if not isinstance(goe, bool):
-        raise CalibrationError(f"device.glove_off_on_estop: expected true/false, got {goe!r}")
+    glove_off = _get(db, "glove_off_on_estop", "device")
+    if not isinstance(glove_off, bool):
+        raise CalibrationError(f"device.glove_off_on_estop: expected true/false, got {glove_off!r}")
     limits = calibration.torque_to_counts(model.torque_limits_nm)
     device = DeviceSettings(
         control_period_us=int(
@@ -282,7 +282,7 @@ def parse_bridge_config(data: Mapping, robot_model=None) -> BridgeConfig:
         watchdog_timeout_ms=_device_param(db, "watchdog_timeout_ms"),
         state_decimation=_device_param(db, "state_decimation"),
         glove_min_switch_ms=_device_param(db, "glove_min_switch_ms"),
-        glove_off_on_estop=goe,
+        glove_off_on_estop=glove_off,
         heartbeat_period_s=_number(_get(db, "heartbeat_period_s", "device"), "device.heartbeat_period_s", 0.001, 1.0),
         torque_limit_counts=tuple(int(abs(v)) for v in limits),
     )

@@ -142,8 +142,8 @@ def test_scenarios_replay_on_a_fresh_core():
         kind, *tokens = line.split()
         f = dict(tok.split("=", 1) for tok in tokens)
         if kind == "scenario":
-            wd, l0, l1, l2, gms, dec, goe = (int(v) for v in f["params"].split(","))
-            params = d.DeviceParams(wd, (l0, l1, l2), gms, dec, bool(goe))
+            watchdog_ms, l0, l1, l2, glove_ms, decimation, glove_off = (int(v) for v in f["params"].split(","))
+            params = d.DeviceParams(watchdog_ms, (l0, l1, l2), glove_ms, decimation, bool(glove_off))
             core = d.FirmwareCore(params, int(f["build_id"]), int(f["period_us"]), int(f["t"]))
         elif kind == "rx":
             core.rx(bytes.fromhex(f["wire"]), int(f["t"]))

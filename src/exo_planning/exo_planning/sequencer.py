@@ -45,6 +45,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -63,6 +64,15 @@ MAX_REFERENCE_AGE_S = 0.1
 #: The plan's acceleration is used in a stop only when the controller's reference is this
 #: close (rad, max over joints) to the plan: otherwise the controller follows something else.
 PLAN_AGREEMENT_RAD = 1e-2
+
+
+class ControllerReference(NamedTuple):
+    """The controller's latest reference (ControllerState): its stamp (s) and reference
+    position (rad) and velocity (rad/s), (3,) in ACTUATED_JOINTS order."""
+
+    stamp_s: float
+    position: np.ndarray
+    velocity: np.ndarray
 
 
 class SequencerError(ValueError):
@@ -249,8 +259,8 @@ class TaskRun:
     def stop(self, now: float, reference=None, stop_s: float = 0.5, limits=None) -> JointTrajectorySpline:
         """Forget everything not sent and return the smooth stop from the reference at ``now``.
 
-        reference: (stamp_s, q, dq) of the controller's latest reference (ControllerState),
-        or None to use the plan. It is carried forward to now: when it agrees with the plan
+        reference: the controller's latest reference (ControllerReference, or any
+        (stamp_s, q, dq)), or None to use the plan. It is carried forward to now: when it agrees with the plan
         at its stamp (within PLAN_AGREEMENT_RAD) as the plan's state at now plus the
         controller's offset from the plan at the stamp (exact when the controller follows
         the plan, whatever the age), otherwise by q + dq age with zero acceleration; the age

@@ -44,7 +44,7 @@ from exo_msgs.msg import GloveCommand, TaskStatus, TrackingStatistics
 from exo_msgs.srv import StartTask
 from exo_planning.qos import latched_qos
 from exo_planning.robot_model import ACTUATED_JOINTS, joint_order, load_robot_model
-from exo_planning.sequencer import DEFAULT_USER_TASK_DIR, SequencerError, TaskRun, find_task
+from exo_planning.sequencer import DEFAULT_USER_TASK_DIR, ControllerReference, SequencerError, TaskRun, find_task
 from exo_planning.spinning import shutdown_race, sigint_through_rclpy
 from exo_planning.stamps import seconds_to_ns, seconds_to_stamp, split_ns, stamp_to_seconds
 from exo_planning.tasks import TaskError, load_task, time_scale_refusal
@@ -138,7 +138,7 @@ class TaskSequencer(Node):
         self._estop: str | None = None  # reason while the e-stop latch is set
         self._estop_at = 0.0
         self._estop_acked = False
-        self._ctrl = None  # latest controller reference: (stamp_s, q, dq) in ACTUATED_JOINTS order
+        self._ctrl: ControllerReference | None = None  # the controller's latest reference
         self._ctrl_arrival = (
             None  # steady-clock time it arrived, s (a sim clock in fast lockstep or before /clock would mislead)
         )
@@ -248,7 +248,7 @@ class TaskSequencer(Node):
         timeout = float(self._param("controller_timeout_s"))
         if timeout > 0.0 and time.monotonic() - self._ctrl_arrival > timeout:
             return None
-        return self._ctrl[1]
+        return self._ctrl.position
 
     # --- starting -------------------------------------------------------------------------
     def _make_run(self, task) -> TaskRun:
@@ -431,7 +431,7 @@ class TaskSequencer(Node):
             self._ctrl_safety = (state, reason)
             self._ctrl_arrival = time.monotonic()
             if np.all(np.isfinite(q)) and np.all(np.isfinite(dq)):
-                self._ctrl = (stamp, q, dq)
+                self._ctrl = ControllerReference(stamp, q, dq)
             job = self._job if self._job is not None and self._job.state == "running" else None
             if state == "estop":
                 fresh = self._estop is None

@@ -35,8 +35,6 @@ from exo_planning.robot_model import ACTUATED_JOINTS
 
 from .table3 import METHOD_NAMES, METHODS, PAPER_JOINT_NUMBER, PAPER_TABLE_III, ProgressBar
 
-JN = PAPER_JOINT_NUMBER
-
 
 def repository_root() -> Path:
     """The git checkout holding this file, or the current directory (installed package)."""
@@ -58,7 +56,8 @@ def _git_commit(root: Path) -> str:
     return out.stdout.strip() + (" + uncommitted changes" if dirty.stdout.strip() else "")
 
 
-def _f(x, digits=4) -> str:
+def _number(x, digits=4) -> str:
+    """x with `digits` decimals for a table cell; "n/a" for None or a non-finite value."""
     if x is None or (isinstance(x, float) and not math.isfinite(x)):
         return "n/a"
     return f"{x:.{digits}f}"
@@ -119,9 +118,9 @@ def _table3_section(doc: dict) -> list:
         for j in ACTUATED_JOINTS:
             p, s = doc["paper"][m][j], doc[m][j]
             lines.append(
-                f"| {METHODS[m]['label']} | {JN[j]} | {_f(p['min'])} | {_f(p['max'])} | {_f(p['mean'])} | "
-                f"{_f(p['variance_column'])} | {_f(s['min'])} | {_f(s['max'])} | {_f(s['mean'])} | "
-                f"{_f(s['range'])} | {s['variance']:.2e} | {s['mean'] / p['mean']:.2f} |"
+                f"| {METHODS[m]['label']} | {PAPER_JOINT_NUMBER[j]} | {_number(p['min'])} | {_number(p['max'])} | {_number(p['mean'])} | "
+                f"{_number(p['variance_column'])} | {_number(s['min'])} | {_number(s['max'])} | {_number(s['mean'])} | "
+                f"{_number(s['range'])} | {s['variance']:.2e} | {s['mean'] / p['mean']:.2f} |"
             )
     faulted = doc.get("faulted_trials")
     if faulted is not None:
@@ -163,7 +162,9 @@ def claim_checks(doc: dict) -> list:
         checks.append({"claim": claim, "paper": paper_ok, "simulation": sim_ok, "detail": detail})
 
     def joints(mask):
-        return ", ".join(str(JN[j]) for j, ok in zip(ACTUATED_JOINTS, mask, strict=True) if ok) or "none"
+        return (
+            ", ".join(str(PAPER_JOINT_NUMBER[j]) for j, ok in zip(ACTUATED_JOINTS, mask, strict=True) if ok) or "none"
+        )
 
     if {"pd_full_gc", "fsmc"} <= set(mean):
         ok = mean["fsmc"] < mean["pd_full_gc"]
@@ -248,7 +249,7 @@ def _benchmark_section(res: dict) -> list:
         for case in ("no_disturbance", "disturbance"):
             r = res[m][case]
             pa = paper.get(m, {}).get(case, {}).get("amplitude_rad")
-            ptxt = " / ".join(_f(v) for v in pa) if pa else paper.get(m, {}).get("note", "not given")
+            ptxt = " / ".join(_number(v) for v in pa) if pa else paper.get(m, {}).get("note", "not given")
             if m == "fsmc":
                 ptxt = '"significantly smaller" than PD and ASMC; smooth torque'
             if m == "smc":
@@ -256,7 +257,9 @@ def _benchmark_section(res: dict) -> list:
 
             def pair(key, digits=4, r=r):
                 v = r.get(key)
-                return "diverged" if v is None or any(x is None for x in v) else " / ".join(_f(x, digits) for x in v)
+                return (
+                    "diverged" if v is None or any(x is None for x in v) else " / ".join(_number(x, digits) for x in v)
+                )
 
             lines.append(
                 f"| {m.upper()} | {case.replace('_', ' ')} | {ptxt} | {pair('amplitude_rad')} | {pair('rmse_rad')} | "
@@ -329,9 +332,9 @@ def _calibration_section(cal: dict | None, model, unc) -> list:
             lines.append(
                 "Validation run of the calibrated configuration (PD + full, "
                 f"{len(val[0]['rmse'])} trials): mean RMSE "
-                + " / ".join(_f(s[j]["mean"]) for j in ACTUATED_JOINTS)
+                + " / ".join(_number(s[j]["mean"]) for j in ACTUATED_JOINTS)
                 + " rad, range "
-                + " / ".join(_f(s[j]["range"]) for j in ACTUATED_JOINTS)
+                + " / ".join(_number(s[j]["range"]) for j in ACTUATED_JOINTS)
                 + f" rad (paper 0.0333 / 0.0448 / 0.0389, range 0.0050 / 0.0160 / 0.0060); fit factor "
                 f"{val[0]['fit_factor']:.2f} (exp of the RMS log ratio over the row's 9 numbers).",
             )
@@ -366,7 +369,7 @@ def _tuning_section(tun: dict | None) -> list:
             continue
         g, t, imp = tun["gains"][j], tun["table_ii"][j], tun["table_ii_implied_zn"][j]
         lines.append(
-            f"| {JN[j]} | {tun['ultimate_gain_units_per_rad'][j]:.3g} | {tun['ultimate_period_s'][j]:.3g} | "
+            f"| {PAPER_JOINT_NUMBER[j]} | {tun['ultimate_gain_units_per_rad'][j]:.3g} | {tun['ultimate_period_s'][j]:.3g} | "
             f"{g['k1']:.3g} | {g['k2']:.3g} | {g['rho']:.3g} | {t['k1']:g} / {t['k2']:g} / {t['rho']:g} | "
             f"{imp['Ku']:.3g} / {imp['Tu_s']:.3g} |"
         )
@@ -374,9 +377,9 @@ def _tuning_section(tun: dict | None) -> list:
     lines += [
         "",
         "Drinking-task RMSE with the tuned gains: PD (rho = 0) "
-        + " / ".join(_f(pd[j]) for j in ACTUATED_JOINTS)
+        + " / ".join(_number(pd[j]) for j in ACTUATED_JOINTS)
         + " rad, FSMC with the tuned rho "
-        + " / ".join(_f(fin[j]) for j in ACTUATED_JOINTS)
+        + " / ".join(_number(fin[j]) for j in ACTUATED_JOINTS)
         + f" rad. {len(tun['steps'])} experiments; every one is in tuning.json with its tracking error.",
         "",
     ]
@@ -400,8 +403,8 @@ def _sensitivity_section(cal_doc: dict, alt_doc: dict | None, alt_gain: float) -
             continue
         for j in ACTUATED_JOINTS:
             lines.append(
-                f"| {METHODS[m]['label']} | {JN[j]} | {_f(cal_doc['paper'][m][j]['mean'])} | "
-                f"{_f(cal_doc[m][j]['mean'])} | {_f(alt_doc[m][j]['mean'])} |"
+                f"| {METHODS[m]['label']} | {PAPER_JOINT_NUMBER[j]} | {_number(cal_doc['paper'][m][j]['mean'])} | "
+                f"{_number(cal_doc[m][j]['mean'])} | {_number(alt_doc[m][j]['mean'])} |"
             )
     checks = claim_checks(alt_doc)
     held = [c["claim"] for c in checks if c["simulation"] is True]
@@ -463,7 +466,7 @@ def discussion_summary(t3, bench, tun, model, unc, analysis, alt=None, alt_gain=
         pd = t3["pd_full_gc"]
         lines.append(
             "- Table III: the PD + full compensation row is the calibration target (sim mean "
-            + " / ".join(_f(pd[j]["mean"]) for j in ACTUATED_JOINTS)
+            + " / ".join(_number(pd[j]["mean"]) for j in ACTUATED_JOINTS)
             + " rad vs paper 0.0333 / 0.0448 / 0.0389). Of the "
             f"{len(checks)} qualitative claims about the other rows, {held} hold in the simulation "
             "(table below); the FSMC rows are predictions, not fitted."
@@ -488,7 +491,7 @@ def discussion_summary(t3, bench, tun, model, unc, analysis, alt=None, alt_gain=
         lines.append(
             f"- Sensitivity, u read as {alt_gain:g} N m per unit: {held} of {len(checks)} claims hold (FSMC beats PD "
             "clearly), but PD + full then tracks to "
-            + " / ".join(_f(v) for v in pd)
+            + " / ".join(_number(v) for v in pd)
             + f" rad, {(paper_pd / pd).min():.1f}-{(paper_pd / pd).max():.1f} x better than the paper. No single reading of u reproduces both the PD row and the FSMC"
             " rows in this plant (see 'What the hardware would have to be like')."
         )
@@ -497,9 +500,9 @@ def discussion_summary(t3, bench, tun, model, unc, analysis, alt=None, alt_gain=
         if pd:
             text = (
                 "- 2-DOF benchmark: PD error amplitude "
-                + " / ".join(_f(v) for v in pd["no_disturbance"]["amplitude_rad"])
+                + " / ".join(_number(v) for v in pd["no_disturbance"]["amplitude_rad"])
                 + " rad without and "
-                + " / ".join(_f(v) for v in pd["disturbance"]["amplitude_rad"])
+                + " / ".join(_number(v) for v in pd["disturbance"]["amplitude_rad"])
                 + " rad with the disturbance (paper: about 0.04 / 0.09 on both joints)."
             )
             fs = bench.get("fsmc")
