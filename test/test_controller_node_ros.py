@@ -23,6 +23,7 @@ import time
 import numpy as np
 import pytest
 
+from exo_control.controller import CONTROLLER_STATE_FIELDS
 from exo_control.names import CONTROLLER_STATUS_NAME
 from rosutil import ROOT, Process, spin_until
 
@@ -31,19 +32,9 @@ pytestmark = pytest.mark.ros
 CONTROLLER_EXE = ROOT / "install" / "exo_control" / "lib" / "exo_control" / "joint_controller"
 #: Order of the joints in the published JointState: not ACTUATED_JOINTS, and with the passive joint.
 STATE_ORDER = ("elbow_flexion", "shoulder_rotation", "shoulder_abduction", "shoulder_flexion")
-FIELDS = (
-    "reference_position",
-    "reference_velocity",
-    "position",
-    "velocity",
-    "error",
-    "error_rate",
-    "sliding_surface",
-    "equivalent_control",
-    "switching_control",
-    "gravity_torque",
-    "effort",
-)
+#: The ControllerState arrays the controller fills (the core's list; test_interfaces_ros checks
+#: it against the message definition).
+FIELDS = CONTROLLER_STATE_FIELDS
 PERIOD_NS = 2_000_000  # the law's T_s (gains.yaml): states are stamped one period apart
 T0_NS = 1000 * 1_000_000_000 + 123_456_789  # an arbitrary first stamp, with a nanosecond part
 Q0 = np.array([0.2, -1.0, 1.2])  # rad, well inside the limits

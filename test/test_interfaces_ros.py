@@ -28,6 +28,22 @@ def peer(tmp_path):
     proc.stop()
 
 
+def _array_fields(message_class) -> tuple:
+    """The float64[] fields of a message class, in the order of its definition."""
+    return tuple(
+        name for name, kind in message_class.get_fields_and_field_types().items() if kind == "sequence<double>"
+    )
+
+
+def test_the_controller_core_fills_every_array_of_controller_state():
+    """exo_control.controller.CONTROLLER_STATE_FIELDS (the ROS-free core's list, which the node
+    and the offline runner fill) is the message's list of float64[] fields, in its order."""
+    from exo_control.controller import CONTROLLER_STATE_FIELDS
+    from exo_msgs.msg import ControllerState
+
+    assert CONTROLLER_STATE_FIELDS == _array_fields(ControllerState)
+
+
 def _filled_messages():
     from exo_msgs.msg import ControllerState, GloveCommand, GloveState, JointCommand, TaskStatus
 
@@ -35,21 +51,7 @@ def _filled_messages():
     cmd = JointCommand(name=names, effort=[1.5, -2.25, 0.125])
     cmd.header.stamp.sec, cmd.header.stamp.nanosec = 12, 345
     state = ControllerState(joint_names=names, controller="fsmc", gravity="partial", safety_state="ok")
-    for i, field in enumerate(
-        [
-            "reference_position",
-            "reference_velocity",
-            "position",
-            "velocity",
-            "error",
-            "error_rate",
-            "sliding_surface",
-            "equivalent_control",
-            "switching_control",
-            "gravity_torque",
-            "effort",
-        ]
-    ):
+    for i, field in enumerate(_array_fields(ControllerState)):
         setattr(state, field, [i + 0.1, i + 0.2, i + 0.3])
     glove_cmd = GloveCommand(command=GloveCommand.CLOSE, grip_strength=0.75)
     glove_state = GloveState(state=GloveState.CLOSED, grip_strength=0.5, holding_object=True, payload_mass=0.55)
