@@ -49,7 +49,7 @@ from rcl_interfaces.srv import GetParameters, SetParameters
 from rclpy.action import ActionClient
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterUninitializedException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
@@ -83,7 +83,7 @@ from exo_msgs.action import ExecuteTask
 from exo_msgs.msg import ControllerState, GloveCommand, GloveState, TaskStatus
 from exo_msgs.srv import SetControlMode
 from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
-from exo_planning.spinning import shutdown_race
+from exo_planning.spinning import signal_ends_normally
 from exo_planning.stamps import stamp_to_seconds
 
 
@@ -778,25 +778,21 @@ def main(args=None):
     executor = None
     spinner = None
     try:
-        node = OperatorConsole()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        spinner = threading.Thread(target=executor.spin, name="ros-executor", daemon=True)
-        spinner.start()
+        with signal_ends_normally():
+            node = OperatorConsole()
+            executor = SingleThreadedExecutor()
+            executor.add_node(node)
+            spinner = threading.Thread(target=executor.spin, name="ros-executor", daemon=True)
+            spinner.start()
 
-        async def serve_until_signal():
-            stop = asyncio.Event()
-            loop = asyncio.get_running_loop()
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                loop.add_signal_handler(sig, stop.set)
-            await ConsoleServer(node).run(stop)
+            async def serve_until_signal():
+                stop = asyncio.Event()
+                loop = asyncio.get_running_loop()
+                for sig in (signal.SIGINT, signal.SIGTERM):
+                    loop.add_signal_handler(sig, stop.set)
+                await ConsoleServer(node).run(stop)
 
-        asyncio.run(serve_until_signal())
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except RuntimeError as exc:
-        if not shutdown_race(exc):  # a signal's shutdown racing the executor is a normal end
-            raise
+            asyncio.run(serve_until_signal())
     except ConsoleError as exc:
         print(f"operator_console: {exc}", file=sys.stderr)
         status = 2

@@ -15,13 +15,9 @@ A node-name remap (`-r __node:=...`) would rename both nodes and is refused.
 
 from __future__ import annotations
 
-import gc
 import sys
 
-import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-
-from exo_planning.spinning import shutdown_race, sigint_through_rclpy
+from exo_planning.spinning import run_nodes
 
 #: The nodes of the loop, in creation order (the simulator first: it is the clock).
 LOOP_NODES = ("exo_sim", "joint_controller")
@@ -32,7 +28,7 @@ def _refuse_node_remap(argv) -> None:
         raise SystemExit("loop_container: a node-name remap would rename both nodes; give per-node parameters instead")
 
 
-def main(args=None):
+def main(args=None) -> int:
     argv = sys.argv if args is None else args
     _refuse_node_remap(argv)
     from exo_control.controller_node import JointControllerNode
@@ -40,33 +36,16 @@ def main(args=None):
     from exo_sim.sim_node import SimNode
 
     warm_plant()  # the plant's kernels load before the nodes are visible (the controller's load when it is built)
-    sigint_through_rclpy()  # KeyboardInterrupt never lands inside rclpy (exo_planning.spinning)
-    rclpy.init(args=argv)
-    nodes = []
-    executor = SingleThreadedExecutor()
-    try:
-        nodes.append(SimNode())
-        nodes.append(JointControllerNode())
-        for node in nodes:
-            executor.add_node(node)
-        gc.freeze()  # start-up objects out of the collector's way: shorter GC pauses in the loop
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except RuntimeError as exc:
-        if not shutdown_race(exc):  # a signal's shutdown racing the executor is a normal end
-            raise
-    except Exception:
-        # A signal can shut the context down between the executor's check and its next
-        # wait: that is a normal shutdown, not a failure.
-        if rclpy.ok():
-            raise
-    finally:
-        executor.shutdown()
-        for node in reversed(nodes):
-            node.destroy_node()
-        rclpy.try_shutdown()
+    # In LOOP_NODES order; a bad parameter of either (ValueError) is one line and status 2.
+    return run_nodes(
+        lambda: [SimNode(), JointControllerNode()],
+        argv,
+        program="loop_container",
+        refused=(ValueError,),
+        refused_status=2,
+        freeze_gc=True,
+    )
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -33,12 +33,9 @@ import sys
 import time
 from datetime import datetime
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy_implementation
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -57,10 +54,8 @@ from exo_bringup.recorder import (
     type_description_hash,
 )
 from exo_bringup.system import DEFAULT_TOPICS
-from exo_planning.spinning import sigint_through_rclpy
+from exo_planning.spinning import run_nodes
 
-#: What rclpy raises when a wait set is built on a context a signal has just shut down.
-_RCLError = _rclpy_implementation.RCLError
 #: Messages that arrive before /clock (use_sim_time) wait, at most this many, for a valid time.
 MAX_PRE_CLOCK = 10_000
 
@@ -384,33 +379,15 @@ def main(args=None) -> int:
     """Record until SIGINT or SIGTERM, then close the bag (summary, footer, metadata.yaml).
 
     rclpy.init installs its handlers for both signals (SignalHandlerOptions.ALL for the default
-    context): a signal shuts the context down and the spin ends. The shutdown runs outside the
-    executor, so the spin ends with ExternalShutdownException, or with RCLError ("the given
-    context is not valid") when it was just building its next wait set; both are a normal end
-    and the finally clause closes the bag. SIGKILL cannot be handled: `exo bag recover` rebuilds
-    that bag from the chunks flushed every flush_period_s.
+    context): a signal shuts the context down and the spin ends (exo_planning.spinning.run_nodes
+    tells that end from a failure); the bag is closed in every case. SIGKILL cannot be handled:
+    `exo bag recover` rebuilds that bag from the chunks flushed every flush_period_s.
     """
-    sigint_through_rclpy()  # KeyboardInterrupt never lands inside rclpy (exo_planning.spinning)
-    rclpy.init(args=args)
-    node = None
-    code = 0
-    try:
-        node = Recorder()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except _RCLError:
-        if rclpy.ok():  # a real failure, not the signal's shutdown racing the executor
-            raise
-    except RecorderError as exc:
-        print(f"recorder: {exc}", file=sys.stderr)
-        code = 1
-    finally:
-        if node is not None:
-            node.close()
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return code
+
+    def close_bag(nodes) -> None:
+        nodes[0].close()
+
+    return run_nodes(Recorder, args, program="recorder", refused=(RecorderError,), closing=close_bag)
 
 
 if __name__ == "__main__":

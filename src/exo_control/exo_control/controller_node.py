@@ -33,16 +33,14 @@ The parameters `controller` and `gravity` always show the active mode: a switch 
 
 from __future__ import annotations
 
-import gc
+import sys
 import time
 from dataclasses import replace
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -62,7 +60,7 @@ from exo_msgs.srv import SetControlMode
 from exo_planning.admission import segment_refusal, size_refusal
 from exo_planning.qos import every_sample_qos, latched_qos
 from exo_planning.robot_model import ACTUATED_JOINTS, JointOrderError, joint_order, load_robot_model
-from exo_planning.spinning import shutdown_race, sigint_through_rclpy
+from exo_planning.spinning import run_nodes
 from exo_planning.stamps import seconds_to_stamp, stamp_to_seconds
 from exo_planning.tracking import TrackingAccumulator
 from exo_planning.trajectory import TrajectoryError
@@ -576,27 +574,12 @@ class JointControllerNode(Node):
         self._diag_pub.publish(array)
 
 
-def main(args=None):
+def main(args=None) -> int:
     from exo_planning.trajectory import warm
 
     warm()  # the compiled sampler of the trajectory admission loads now, not at the first message
-    sigint_through_rclpy()  # KeyboardInterrupt never lands inside rclpy (exo_planning.spinning)
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = JointControllerNode()
-        gc.freeze()  # start-up objects out of the collector's way: shorter GC pauses in the loop
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except RuntimeError as exc:
-        if not shutdown_race(exc):  # a signal's shutdown racing the executor is a normal end
-            raise
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    return run_nodes(JointControllerNode, args, program="joint_controller", freeze_gc=True)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -35,7 +35,6 @@ both threads (seen at start-up: 0.33 s, docs/benchmarks.md "The real-time serial
 
 from __future__ import annotations
 
-import gc
 import sys
 import threading
 import time
@@ -46,7 +45,6 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import PublisherEventCallbacks
-from rclpy.executors import ExternalShutdownException
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
@@ -69,7 +67,7 @@ from exo_hw_bridge.protocol import AckResult
 from exo_hw_bridge.transport import SerialTransport, TransportError
 from exo_msgs.msg import GloveCommand, GloveState, JointCommand
 from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
-from exo_planning.spinning import shutdown_race, sigint_through_rclpy
+from exo_planning.spinning import run_nodes
 from exo_planning.stamps import split_ns, stamp_to_ns
 
 #: How long a service or a transition waits for the device's ACK, s.
@@ -433,30 +431,18 @@ class SerialBridge(LifecycleNode):
         return super().destroy_node()
 
 
-def main(args=None):
-    sigint_through_rclpy()  # KeyboardInterrupt never lands inside rclpy (exo_planning.spinning)
-    rclpy.init(args=args)
-    node = None
-    status = 0
-    try:
-        node = SerialBridge()
-        gc.freeze()  # start-up objects out of the collector's way: shorter GC pauses in the loop
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except RuntimeError as exc:
-        if not shutdown_race(exc):  # a signal's shutdown racing the executor is a normal end
-            raise
-    except (CalibrationError, TransportError, BridgeError) as exc:
-        print(f"serial_bridge: {exc}", file=sys.stderr)
-        status = 1
-    finally:
-        if node is not None:
-            if node.failure is not None:
-                status = 1
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return status
+def main(args=None) -> int:
+    def failed(nodes) -> int | None:
+        return 1 if nodes[0].failure is not None else None  # the bridge stopped itself on a fault
+
+    return run_nodes(
+        SerialBridge,
+        args,
+        program="serial_bridge",
+        refused=(CalibrationError, TransportError, BridgeError),
+        freeze_gc=True,
+        closing=failed,
+    )
 
 
 if __name__ == "__main__":

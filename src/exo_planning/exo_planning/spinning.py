@@ -6,13 +6,21 @@ set or taking a message, with a RuntimeError of rclpy's C layer (RCLError "the g
 is not valid", or pybind11's failed conversion in a take). Each is a normal end, not a
 crash to print a traceback for: `shutdown_race` tells them from a real failure, which
 happens while the context is still valid.
+
+run_nodes is every long-running node's main(): init, build, spin on one single-threaded
+executor until a signal, and a clean end in every case.
 """
 
 from __future__ import annotations
 
+import gc
 import signal
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
 import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
 
 def shutdown_race(exc: BaseException, context=None) -> bool:
@@ -37,4 +45,69 @@ def sigint_through_rclpy() -> None:
     signal.signal(signal.SIGINT, _sigint_seen_by_rclpy)
 
 
-__all__ = ["shutdown_race", "sigint_through_rclpy"]
+@contextmanager
+def signal_ends_normally(context=None) -> Iterator[None]:
+    """Around a spin: a signal's end (ExternalShutdownException, KeyboardInterrupt, or the
+    RuntimeError of shutdown_race) leaves the block quietly; any other exception propagates."""
+    try:
+        yield
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except RuntimeError as exc:
+        if not shutdown_race(exc, context):  # a signal's shutdown racing the executor is a normal end
+            raise
+
+
+def run_nodes(
+    make_nodes: Callable,
+    args=None,
+    *,
+    program: str,
+    refused: tuple = (),
+    refused_status: int = 1,
+    freeze_gc: bool = False,
+    closing: Callable | None = None,
+) -> int:
+    """Run the nodes make_nodes() builds (one node or a list) on one single-threaded executor
+    until a signal; returns the exit status.
+
+    A signal's end (ExternalShutdownException, KeyboardInterrupt, shutdown_race) is status 0.
+    An exception of a type in ``refused`` (what the nodes refuse at start: a bad parameter, a
+    port that will not open) prints "<program>: <reason>" as one line on stderr and gives
+    refused_status; anything else propagates (a bug: its traceback is the report).
+    freeze_gc: move the start-up objects out of the collector's way before spinning (shorter
+    GC pauses in a control loop). closing(nodes) runs before the nodes are destroyed, whatever
+    the end (e.g. a recorder closing its file); a status it returns (an int) replaces 0.
+    """
+    sigint_through_rclpy()  # KeyboardInterrupt never lands inside rclpy
+    rclpy.init(args=args)
+    nodes: list = []
+    executor = SingleThreadedExecutor()
+    status = 0
+    try:
+        with signal_ends_normally():
+            built = make_nodes()
+            nodes = list(built) if isinstance(built, list | tuple) else [built]
+            for node in nodes:
+                executor.add_node(node)
+            if freeze_gc:
+                gc.freeze()
+            executor.spin()
+    except refused as exc:
+        print(f"{program}: {exc}", file=sys.stderr)
+        status = refused_status
+    finally:
+        try:
+            if closing is not None and nodes:
+                closed = closing(nodes)
+                if isinstance(closed, int) and status == 0:
+                    status = closed
+        finally:
+            executor.shutdown()
+            for node in reversed(nodes):
+                node.destroy_node()
+            rclpy.try_shutdown()
+    return status
+
+
+__all__ = ["run_nodes", "shutdown_race", "sigint_through_rclpy", "signal_ends_normally"]

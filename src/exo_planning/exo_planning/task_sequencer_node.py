@@ -20,19 +20,18 @@ use_sim_time is true), so a simulated run is reproducible.
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import rclpy
 from builtin_interfaces.msg import Duration
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.task import Future
 from std_msgs.msg import Bool, String
@@ -45,7 +44,7 @@ from exo_msgs.srv import StartTask
 from exo_planning.qos import latched_qos
 from exo_planning.robot_model import ACTUATED_JOINTS, joint_order, load_robot_model
 from exo_planning.sequencer import DEFAULT_USER_TASK_DIR, ControllerReference, SequencerError, TaskRun, find_task
-from exo_planning.spinning import shutdown_race, sigint_through_rclpy
+from exo_planning.spinning import run_nodes
 from exo_planning.stamps import seconds_to_ns, seconds_to_stamp, split_ns, stamp_to_seconds
 from exo_planning.tasks import TaskError, load_task, time_scale_refusal
 from exo_planning.tracking import TrackingTotals
@@ -583,31 +582,14 @@ class TaskSequencer(Node):
         return result
 
 
-def main(args=None):
+def main(args=None) -> int:
     from exo_planning.trajectory import warm
 
     warm()  # the compiled sampler loads now, not at the first stop or approach
-    sigint_through_rclpy()  # KeyboardInterrupt never lands inside rclpy (exo_planning.spinning)
-    rclpy.init(args=args)
-    node = None
     # One thread: rclpy's MultiThreadedExecutor costs several times more CPU per callback,
     # and /clock ticks every control period.
-    executor = SingleThreadedExecutor()
-    try:
-        node = TaskSequencer()
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except RuntimeError as exc:
-        if not shutdown_race(exc):  # a signal's shutdown racing the executor is a normal end
-            raise
-    finally:
-        executor.shutdown()
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    return run_nodes(TaskSequencer, args, program="task_sequencer")
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -30,7 +30,6 @@ from pathlib import Path
 import numpy as np
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.utilities import remove_ros_args
@@ -39,7 +38,7 @@ from sensor_msgs.msg import JointState
 from exo_msgs.srv import CapturePose
 from exo_planning.robot_model import ACTUATED_JOINTS, JointOrderError, joint_order, load_robot_model
 from exo_planning.sequencer import DEFAULT_USER_TASK_DIR
-from exo_planning.spinning import shutdown_race, sigint_through_rclpy
+from exo_planning.spinning import sigint_through_rclpy, signal_ends_normally
 from exo_planning.tasks import TaskError, task_path
 from exo_planning.teach import TeachError, capture_pose
 
@@ -200,30 +199,26 @@ def main(argv=None):
     node = None
     status = 0
     try:
-        # The one-shot run is a node of its own name, beside a running teach_pose node.
-        name = "teach_pose" if args.task is None else "teach_pose_once"
-        node = TeachNode(name, parameter_overrides=parameter_overrides)
-        if args.task is None:
-            rclpy.spin(node)
-        else:
-            deadline = time.monotonic() + args.timeout
-            while not node.state_received.is_set() and time.monotonic() < deadline:
-                rclpy.spin_once(node, timeout_sec=0.05)
-            if not node.state_received.is_set():
-                print(f"teach_pose: no joint state on /joint_states within {args.timeout} s", file=sys.stderr)
-                status = 2
+        with signal_ends_normally():
+            # The one-shot run is a node of its own name, beside a running teach_pose node.
+            name = "teach_pose" if args.task is None else "teach_pose_once"
+            node = TeachNode(name, parameter_overrides=parameter_overrides)
+            if args.task is None:
+                rclpy.spin(node)
             else:
-                try:
-                    _, _, message = node.capture(args.task, args.pose)
-                    print(message)
-                except (CaptureRefused, TeachError, TaskError, OSError) as exc:
-                    print(f"teach_pose: refused: {exc}", file=sys.stderr)
-                    status = 1
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except RuntimeError as exc:
-        if not shutdown_race(exc):  # a signal's shutdown racing the executor is a normal end
-            raise
+                deadline = time.monotonic() + args.timeout
+                while not node.state_received.is_set() and time.monotonic() < deadline:
+                    rclpy.spin_once(node, timeout_sec=0.05)
+                if not node.state_received.is_set():
+                    print(f"teach_pose: no joint state on /joint_states within {args.timeout} s", file=sys.stderr)
+                    status = 2
+                else:
+                    try:
+                        _, _, message = node.capture(args.task, args.pose)
+                        print(message)
+                    except (CaptureRefused, TeachError, TaskError, OSError) as exc:
+                        print(f"teach_pose: refused: {exc}", file=sys.stderr)
+                        status = 1
     finally:
         if node is not None:
             node.destroy_node()

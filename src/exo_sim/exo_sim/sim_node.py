@@ -69,11 +69,9 @@ import time
 from collections import deque
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock as ClockMsg
@@ -91,7 +89,7 @@ from exo_planning.robot_model import (
     load_robot_model,
     values_in_joint_order,
 )
-from exo_planning.spinning import shutdown_race, sigint_through_rclpy
+from exo_planning.spinning import run_nodes
 from exo_planning.stamps import seconds_to_ns, split_ns, stamp_to_ns
 from exo_planning.tasks import TaskError, load_task
 from exo_sim.pacing import RealTimeCap
@@ -638,30 +636,12 @@ class SimNode(Node):
         self._diag_pub.publish(msg)
 
 
-def main(args=None):
+def main(args=None) -> int:
     from exo_sim.kernel import warm
 
     warm()  # load the compiled kernels before the node is visible, not in its first cycle
-    sigint_through_rclpy()  # KeyboardInterrupt never lands inside rclpy (exo_planning.spinning)
-    rclpy.init(args=args)
-    node = None
-    status = 0
-    try:
-        node = SimNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except RuntimeError as exc:
-        if not shutdown_race(exc):  # a signal's shutdown racing the executor is a normal end
-            raise
-    except ValueError as exc:  # a bad parameter: one line, before anything is published
-        print(f"exo_sim: {exc}", file=sys.stderr)
-        status = 2
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return status
+    # A bad parameter (ValueError): one line, status 2, before anything is published.
+    return run_nodes(SimNode, args, program="exo_sim", refused=(ValueError,), refused_status=2)
 
 
 if __name__ == "__main__":
