@@ -549,9 +549,9 @@ class JointController:
     def _ramp_weight(self, t: float):
         """(flags, weight, from rows) of the crossfade at t; ends it once its weight reaches 1."""
         if self._ramp_from is not None:
-            a = (t - self._ramp_start) / self._transfer
-            if a < 1.0:
-                return RAMP_FLAG, max(a, 0.0), _kernel_rows(self._ramp_from)
+            running, weight = kernel.crossfade_weight(t, self._ramp_start, self._transfer)
+            if running:
+                return RAMP_FLAG, weight, _kernel_rows(self._ramp_from)
             self._ramp_from = None
         return 0, 0.0, self._zero_rows
 

@@ -70,6 +70,16 @@ SATURATED = 4  # code: a torque was clipped to its limit
 
 # --------------------------------------------------------------------------- equations
 @kernel
+def crossfade_weight(t, start_s, transfer_s):
+    """The bumpless transfer's weight a = (t - t_switch) / transfer_time_s (exo_control.controller):
+    (running, a clipped to >= 0). running is False once a >= 1: the crossfade has ended."""
+    a = (t - start_s) / transfer_s
+    if a < 1.0:
+        return True, 0.0 if 0.0 > a else a
+    return False, 1.0
+
+
+@kernel
 def surface(error, error_rate, error_integral, k1, k2):
     """Eq. (10): S = de/dt + k1 int(e) + k2 e (rad/s)."""
     return error_rate + k1 * error_integral + k2 * error

@@ -148,13 +148,11 @@ def _make_fused_steps(dependencies: int):
             weight = 0.0
             ramp_rows = no_ramp
             if ramp_on:
-                a = (t - ramp_start) / transfer
-                if a < 1.0:
+                ramp_on, a = control_kernel.crossfade_weight(t, ramp_start, transfer)
+                if ramp_on:
                     step_flags = flags | control_kernel.RAMP
-                    weight = 0.0 if 0.0 > a else a
+                    weight = a
                     ramp_rows = ramp_from
-                else:
-                    ramp_on = False
             code, block = control_kernel.control_step(
                 step_flags,
                 kind,
