@@ -47,7 +47,9 @@ Modes:
 
 Stale-command policy (both modes): the last valid command stays in force for at most
 stale_command_limit_s of sim time, after which the simulated driver applies zero torque
-(goes limp), as the firmware's watchdog does. Bad commands (unknown or missing joint names,
+(goes limp), as the firmware's watchdog does. The freshness rule, this policy and the
+real-time catch-up are exo_sim.stepping (ROS-free, tested with explicit times); this node
+wires them to its subscription and timers. Bad commands (unknown or missing joint names,
 wrong length, NaN or inf) are rejected with a logged reason and do not replace the last
 valid command.
 
@@ -95,14 +97,11 @@ from exo_planning.tasks import TaskError, load_task
 from exo_sim.pacing import RealTimeCap
 from exo_sim.scene import apply_due_gloves, apply_scene, task_scene
 from exo_sim.simulator import ExoSimulator, SimulatorError, load_sim_config
+from exo_sim.stepping import MAX_CATCH_UP_STEPS, CommandPolicy, RealTimeSchedule
 from exo_sim.verdict import SIM_STATUS_NAME
 
 MODES = ("lockstep", "realtime")
 GLOVE_STATE_PERIOD_S = 0.1
-#: realtime: most steps one late timer tick takes to catch up with the wall clock (0.1 s at
-#: 2 ms): enough for the scheduling stalls of a loaded machine (seen: 40-100 ms on 2 shared
-#: cores), small enough that a suspended process does not flood the controller with states.
-MAX_CATCH_UP_STEPS = 50
 #: realtime: a tick this many periods late or more is logged (20 ms at 2 ms: the controller
 #: has been out of the loop long enough for the arm to move under the command in force).
 STALL_LOG_STEPS = 10
@@ -229,10 +228,8 @@ class SimNode(Node):
         self._state_msg = JointState(name=list(ACTUATED_JOINTS))
         self._clock_msg = ClockMsg()
         self._glove_schedule = GloveSchedule()
-        self._last_valid_command = np.zeros(3)
-        self._last_valid_ns = 0  # sim time (ns) of the state the last valid command answered
-        self._awaiting_ns = None  # stamp (ns) of the newest published state
-        self._answered = True  # the newest published state has its command
+        self._policy = CommandPolicy(self._mode == "lockstep", self._stale_limit_ns)  # exo_sim.stepping
+        self._schedule = RealTimeSchedule(self._period)
         self._published_at = 0.0
         self._last_glove = None
         self._counts = {
@@ -240,10 +237,6 @@ class SimNode(Node):
             "timeouts": 0,
             "late_commands": 0,
             "rejected_commands": 0,
-            "stale_commands": 0,
-            "overruns": 0,
-            # steps with zero torque: the command in force was older than stale_command_limit_s
-            "limp_steps": 0,
         }
         self._step_work_s = 0.0  # wall time spent in _step, summed, s (diagnostics)
         # Steady time from publishing a state to the arrival of the command answering it, s,
@@ -254,8 +247,6 @@ class SimNode(Node):
         self._reject_logged = {}  # kind of rejection -> steady time of its last log line
         self._running = False
         self._first_state_due = None  # lockstep start: steady time after which to start anyway
-        self._wall_start = None
-        self._rt_periods = 0  # realtime: control periods of sim time since the start
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._clock_timer = self.create_timer(0.1, self._publish_idle_clock, clock=steady)
         self.create_timer(
@@ -288,7 +279,7 @@ class SimNode(Node):
         return measurement
 
     def _publish_idle_clock(self):
-        if self._wall_start is None:
+        if self._schedule.start_s is None:
             self._publish_clock(seconds_to_ns(self._sim.time_s))
 
     def _controller_connected(self) -> bool:
@@ -315,8 +306,7 @@ class SimNode(Node):
         """realtime: the wall-clock time line starts; the arm rests until a controller connects
         (or the steady time deadline passes), its state published every REST_PUBLISH_PERIOD_S."""
         self._clock_timer.cancel()
-        self._wall_start = time.monotonic()
-        self._rt_periods = 0
+        self._schedule.start(time.monotonic())
         self._rest_origin_s = self._sim.time_s
         self._rest_deadline = deadline
         self._resting = True
@@ -330,16 +320,15 @@ class SimNode(Node):
 
     def _rest_to_now(self) -> None:
         """Sim time to the wall clock's control instant, the arm at rest (no integration)."""
-        periods = int((time.monotonic() - self._wall_start) / self._period)
-        if periods > self._rt_periods:
-            self._rt_periods = periods
+        periods = self._schedule.advance_to(time.monotonic())
+        if periods is not None:
             self._measurement = self._sim.rest(self._rest_origin_s + periods * self._period)
 
     def _rest_tick(self) -> None:
         self._rest_to_now()
         if self._rest_deadline is not None and time.monotonic() >= self._rest_deadline:
             self._end_rest(f"no controller within {self._timeout} s of /exo/sim/start")
-        elif stamp_ns_of(self._measurement) != self._awaiting_ns:
+        elif stamp_ns_of(self._measurement) != self._policy.awaiting_ns:
             self._publish_state(self._measurement)
 
     def _end_rest(self, why: str) -> None:
@@ -348,7 +337,7 @@ class SimNode(Node):
         self._resting = False
         self._rest_to_now()
         self.get_logger().info(f"{why}: stepping in real time from t = {self._sim.time_s:.3f} s")
-        if stamp_ns_of(self._measurement) != self._awaiting_ns:  # (a state is never published twice)
+        if stamp_ns_of(self._measurement) != self._policy.awaiting_ns:  # (a state is never published twice)
             self._publish_state(self._measurement)
         self._step_timer.reset()
 
@@ -356,15 +345,14 @@ class SimNode(Node):
         """lockstep: publish the first state (realtime starts with _begin_rest)."""
         self._first_state_due = None
         self._clock_timer.cancel()
-        self._wall_start = time.monotonic()
-        self._rt_periods = 0
-        self._cap.start(self._sim.time_s, self._wall_start)
+        self._schedule.start(time.monotonic())
+        self._cap.start(self._sim.time_s, self._schedule.start_s)
         self._publish_state(self._measurement)
         self._repeat_timer.reset()
 
     def _repeat_first_state(self) -> None:
         """lockstep: the first state again (same message, same stamp) until it is answered."""
-        if self._answered or self._sim.step_count > 0:
+        if self._policy.answered or self._sim.step_count > 0:
             self._repeat_timer.cancel()
             return
         self._state_pub.publish(self._state_msg)
@@ -389,8 +377,7 @@ class SimNode(Node):
         msg.effort = m.effort_nm[0].tolist()
         self._publish_clock(ns)
         self._state_pub.publish(msg)
-        self._awaiting_ns = ns
-        self._answered = False
+        self._policy.published(ns)
         now = time.monotonic()
         if self._published_at:
             self._interval_s.append(now - self._published_at)
@@ -402,11 +389,8 @@ class SimNode(Node):
         return seconds_to_ns(self._sim.time_s)
 
     def _command_in_force(self) -> np.ndarray:
-        """The stale-command policy: the last valid command, or zero once it is too old."""
-        if self._sim_ns() - self._last_valid_ns > self._stale_limit_ns:
-            self._counts["limp_steps"] += 1
-            return np.zeros(3)
-        return self._last_valid_command
+        """The stale-command policy (exo_sim.stepping): the last valid command, or zero once it is too old."""
+        return self._policy.in_force(self._sim_ns())
 
     def _step(self, effort) -> None:
         started = time.perf_counter()
@@ -430,20 +414,10 @@ class SimNode(Node):
         if effort is None:
             return
         ns = stamp_to_ns(msg.header.stamp)
-        if self._awaiting_ns is None:
-            fresh = False
-        elif self._mode == "lockstep":
-            fresh = ns == self._awaiting_ns and not self._answered
-        else:  # realtime: the newest valid command is in force, late or not
-            fresh = self._last_valid_ns < ns <= self._awaiting_ns and not self._answered
-        if not fresh:
-            self._counts["stale_commands"] += 1
+        if not self._policy.offer(ns, effort):  # exo_sim.stepping: fresh or counted as stale
             return
-        self._last_valid_command = effort
-        self._last_valid_ns = ns
         self._note_response(ns)
-        if ns == self._awaiting_ns:
-            self._answered = True
+        if ns == self._policy.awaiting_ns:
             if self._resting and self._controller_connected():
                 # A controller answers the resting state: it is in the loop, start stepping
                 # with its command (connected alone is not enough: DDS can report its
@@ -498,7 +472,7 @@ class SimNode(Node):
             if self._controller_connected() or time.monotonic() >= self._first_state_due:
                 self._begin()
             return
-        if not self._running or self._answered or self._wall_start is None:
+        if not self._running or self._policy.answered or self._schedule.start_s is None:
             return
         if time.monotonic() - self._published_at > self._timeout:
             self._counts["timeouts"] += 1
@@ -510,22 +484,17 @@ class SimNode(Node):
             self._step(self._command_in_force())
 
     def _realtime_tick(self):
-        due = int((time.monotonic() - self._wall_start) / self._period) - self._rt_periods
-        if due >= STALL_LOG_STEPS:
+        late = self._schedule.elapsed_periods(time.monotonic()) - self._schedule.periods
+        if late >= STALL_LOG_STEPS:
             self.get_logger().warning(
-                f"realtime: this tick came {due * self._period * 1e3:.0f} ms late: "
-                f"{min(due, MAX_CATCH_UP_STEPS)} steps taken at once with the command in force "
+                f"realtime: this tick came {late * self._period * 1e3:.0f} ms late: "
+                f"{min(late, MAX_CATCH_UP_STEPS)} steps taken at once with the command in force "
                 f"(t = {self._sim.time_s:.3f} s)",
                 throttle_duration_sec=1.0,
             )
-        if due > MAX_CATCH_UP_STEPS:  # the process stalled: skip the lost wall time
-            self._counts["overruns"] += due - MAX_CATCH_UP_STEPS
-            self._rt_periods += due - MAX_CATCH_UP_STEPS
-            due = MAX_CATCH_UP_STEPS
-        for _ in range(due):
-            if not self._answered:
+        for _ in range(self._schedule.due(time.monotonic())):  # a stalled process skips the excess
+            if not self._policy.answered:
                 self._counts["late_commands"] += 1
-            self._rt_periods += 1
             self._step(self._command_in_force())
 
     # --- glove ------------------------------------------------------------------------------
@@ -562,18 +531,17 @@ class SimNode(Node):
             else:
                 pose = self._initial_pose
             # Running: the reset state is the next sample (t + T_s), so stamps strictly increase.
-            published = self._wall_start is not None
+            published = self._schedule.start_s is not None
             t0 = self._sim.time_s + (self._period if published else 0.0)
             self._measurement = self._reset(pose, t0=t0)
         except (ValueError, SimulatorError) as exc:
             response.success, response.message = False, f"reset refused: {exc}"
             return response
         # At rest with zero torque; a command computed before the reset is stale from now on.
-        self._last_valid_command = np.zeros(3)
-        self._last_valid_ns = self._sim_ns() - 1
+        self._policy.discard(self._sim_ns())
         self._glove_schedule.clear()
         if published:
-            self._rt_periods += 1  # realtime: the skipped period keeps sim time on the wall clock
+            self._schedule.skip()  # realtime: the skipped period keeps sim time on the wall clock
             self._publish_state(self._measurement)
         response.success, response.message = True, f"reset to {np.round(pose, 4).tolist()} rad"
         return response
@@ -611,8 +579,13 @@ class SimNode(Node):
                 )
         return out
 
+    def _all_counts(self) -> dict:
+        """The node's counters and the stepping policy's (stale_commands, limp_steps, overruns)."""
+        return {**self._counts, **self._policy.counts, "overruns": self._schedule.overruns}
+
     def _publish_diagnostics(self):
-        wall = time.monotonic() - self._wall_start if self._wall_start else 0.0
+        start = self._schedule.start_s
+        wall = time.monotonic() - start if start else 0.0
         status = DiagnosticStatus(name=SIM_STATUS_NAME, hardware_id="exo_sim")
         problems = self._counts["timeouts"] + self._counts["rejected_commands"]
         status.level = DiagnosticStatus.OK if problems == 0 else DiagnosticStatus.WARN
@@ -628,7 +601,7 @@ class SimNode(Node):
             # publication), us: the rest of a lockstep cycle is DDS and the executors.
             "step_work_mean_us": f"{1e6 * self._step_work_s / max(self._counts['steps'], 1):.1f}",
             **self._response_percentiles(),
-            **{k: str(v) for k, v in self._counts.items()},
+            **{k: str(v) for k, v in self._all_counts().items()},
         }
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         msg = DiagnosticArray(status=[status])
