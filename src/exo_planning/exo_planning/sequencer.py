@@ -75,6 +75,49 @@ class ControllerReference(NamedTuple):
     velocity: np.ndarray
 
 
+#: Safety states of the controller that abort a running task (latched in the controller).
+ABORTING_SAFETY_STATES = ("estop", "fault")
+
+
+def goal_refusal(
+    *,
+    estop: str | None,
+    controller_safety: tuple | None,
+    running_task: str | None,
+    require_controller: bool,
+    controller_cycles: int | None,
+    controller_age_s: float,
+    controller_timeout_s: float,
+) -> str:
+    """Why no task can start now ('' when one can): the task sequencer's refusal rules.
+
+    estop: the latched e-stop's reason, or None. controller_safety: (state, reason) of the
+    controller's latest totals, or None. running_task: the name of the running task, or None.
+    require_controller: refuse without the controller's totals. controller_cycles: the cycles
+    in its latest totals (None: no totals yet); controller_age_s: steady time since they
+    arrived, s; controller_timeout_s: how old totals of a controller that has cycled may be
+    (0: no limit). The controller announces its totals at start (zero cycles) and they are
+    latched: a controller that has not cycled is waiting for its first state and is ready;
+    one that cycled and went quiet is not.
+    """
+    if estop is not None:
+        return f"e-stop is active ({estop}): reset the controller first; a new goal is needed afterwards"
+    if controller_safety is not None and controller_safety[0] in ABORTING_SAFETY_STATES:
+        state, reason = controller_safety
+        return f"the controller is in {state} ({reason or 'no reason given'}): reset it first"
+    if running_task is not None:
+        return f"task {running_task!r} is running; cancel it first"
+    if require_controller:
+        if controller_cycles is None:
+            return "no tracking statistics from the joint controller yet: is it running?"
+        if controller_cycles > 0 and controller_timeout_s > 0.0 and controller_age_s > controller_timeout_s:
+            return (
+                f"the controller's last tracking statistics are {controller_age_s:.2f} s old: "
+                "is the joint controller running?"
+            )
+    return ""
+
+
 class SequencerError(ValueError):
     """A task run cannot be made or fed as asked (bad time, shape, infeasible approach)."""
 

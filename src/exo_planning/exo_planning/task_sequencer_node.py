@@ -43,7 +43,15 @@ from exo_msgs.msg import GloveCommand, TaskStatus, TrackingStatistics
 from exo_msgs.srv import StartTask
 from exo_planning.qos import latched_qos
 from exo_planning.robot_model import ACTUATED_JOINTS, joint_order, load_robot_model
-from exo_planning.sequencer import DEFAULT_USER_TASK_DIR, ControllerReference, SequencerError, TaskRun, find_task
+from exo_planning.sequencer import (
+    ABORTING_SAFETY_STATES,
+    DEFAULT_USER_TASK_DIR,
+    ControllerReference,
+    SequencerError,
+    TaskRun,
+    find_task,
+    goal_refusal,
+)
 from exo_planning.spinning import run_nodes
 from exo_planning.stamps import seconds_to_ns, seconds_to_stamp, split_ns, stamp_to_seconds
 from exo_planning.tasks import TaskError, load_task, time_scale_refusal
@@ -58,8 +66,6 @@ APPROACH_SPEED_FRACTION = 0.5
 TRACKING_DEPTH = 100
 #: Period of the steady-clock check for a lost controller, s (a tenth of the default timeout).
 CONTROLLER_WATCH_PERIOD_S = 0.1
-#: Safety states of the controller that abort a running task (latched in the controller).
-ABORTING_SAFETY_STATES = ("estop", "fault")
 
 
 def spline_to_msg(spline: JointTrajectorySpline, stamp_s: float) -> JointTrajectory:
@@ -216,29 +222,17 @@ class TaskSequencer(Node):
         return load_task(path, self._model, time_scale=scale)
 
     def _refusal_locked(self) -> str:
-        """Why no task can start now ('' when one can). Caller holds the lock."""
-        if self._estop is not None:
-            return f"e-stop is active ({self._estop}): reset the controller first; a new goal is needed afterwards"
-        if self._ctrl_safety is not None and self._ctrl_safety[0] in ABORTING_SAFETY_STATES:
-            state, reason = self._ctrl_safety
-            return f"the controller is in {state} ({reason or 'no reason given'}): reset it first"
+        """Why no task can start now ('' when one can; exo_planning.sequencer.goal_refusal). Caller holds the lock."""
         job = self._job
-        if job is not None and job.state == "running":
-            return f"task {job.run.task.name!r} is running; cancel it first"
-        if self._param("require_controller_state"):
-            # The controller announces its totals when it starts (zero cycles) and they are
-            # latched: without them the task's window could not be scored. A controller that
-            # has not cycled yet is waiting for its first state (lockstep before the
-            # simulator starts) and is ready; one that cycled and went quiet is not.
-            if self._totals is None:
-                return "no tracking statistics from the joint controller yet: is it running?"
-            timeout = float(self._param("controller_timeout_s"))
-            age = time.monotonic() - self._ctrl_arrival
-            if self._totals.cycles > 0 and timeout > 0.0 and age > timeout:
-                return (
-                    f"the controller's last tracking statistics are {age:.2f} s old: is the joint controller running?"
-                )
-        return ""
+        return goal_refusal(
+            estop=self._estop,
+            controller_safety=self._ctrl_safety,
+            running_task=job.run.task.name if job is not None and job.state == "running" else None,
+            require_controller=bool(self._param("require_controller_state")),
+            controller_cycles=None if self._totals is None else self._totals.cycles,
+            controller_age_s=0.0 if self._ctrl_arrival is None else time.monotonic() - self._ctrl_arrival,
+            controller_timeout_s=float(self._param("controller_timeout_s")),
+        )
 
     def _measured_start(self):
         """The controller's reference now, if recent tracking statistics gave one."""

@@ -14,6 +14,7 @@ from exo_planning.sequencer import (
     TaskRun,
     available_tasks,
     find_task,
+    goal_refusal,
     stop_segment,
 )
 from exo_planning.tasks import TaskError, load_task, parse_task, task_path
@@ -353,3 +354,42 @@ def test_find_task_prefers_the_users_copy(tmp_path):
         find_task("  ", tmp_path)
     with pytest.raises(TaskError, match="task file not found"):
         find_task(tmp_path / "absent.yaml")
+
+
+READY = dict(
+    estop=None,
+    controller_safety=("ok", ""),
+    running_task=None,
+    require_controller=True,
+    controller_cycles=0,
+    controller_age_s=5.0,
+    controller_timeout_s=1.0,
+)
+
+
+def test_goal_refusal_is_empty_when_a_task_can_start():
+    # A controller that has announced its totals but not cycled is waiting for its first state.
+    assert goal_refusal(**READY) == ""
+    assert goal_refusal(**{**READY, "controller_cycles": 500, "controller_age_s": 0.5}) == ""
+    assert goal_refusal(**{**READY, "require_controller": False, "controller_cycles": None}) == ""
+
+
+@pytest.mark.parametrize(
+    "change, words",
+    [
+        ({"estop": "operator"}, "e-stop is active (operator)"),
+        ({"controller_safety": ("fault", "velocity trip")}, "the controller is in fault (velocity trip)"),
+        ({"controller_safety": ("estop", "")}, "the controller is in estop (no reason given)"),
+        ({"running_task": "drinking"}, "task 'drinking' is running"),
+        ({"controller_cycles": None}, "no tracking statistics from the joint controller yet"),
+        ({"controller_cycles": 500, "controller_age_s": 1.5}, "1.50 s old"),
+    ],
+)
+def test_goal_refusal_names_the_first_reason(change, words):
+    assert words in goal_refusal(**{**READY, **change})
+
+
+def test_goal_refusal_orders_its_reasons_e_stop_first():
+    everything = {**READY, "estop": "operator", "controller_safety": ("fault", "x"), "running_task": "eating"}
+    assert goal_refusal(**everything).startswith("e-stop is active")
+    assert goal_refusal(**{**everything, "estop": None}).startswith("the controller is in fault")
