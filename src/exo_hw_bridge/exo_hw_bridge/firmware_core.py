@@ -190,6 +190,7 @@ class FirmwareCore:
         self._core = ctypes.create_string_buffer(_LIB.exo_host_core_size())
         self._state = (ctypes.c_int64 * len(_STATE_INDEX))()
         self._counts = (ctypes.c_int32 * 3)()
+        self._tx_buffer = ctypes.create_string_buffer(TX_CAPACITY)  # tx_read's, made once (not per tick)
         limits = (ctypes.c_int32 * 3)(*params.torque_limit_counts)
         _LIB.exo_host_core_init(
             self._core,
@@ -246,10 +247,9 @@ class FirmwareCore:
         n = pending if cap is None else max(0, min(int(cap), pending))
         if n == 0:
             return b""
-        buf = ctypes.create_string_buffer(n)
-        got = _LIB.exo_core_tx_read(self._core, buf, n)
+        got = _LIB.exo_core_tx_read(self._core, self._tx_buffer, n)
         self._refresh()
-        return buf.raw[:got]
+        return self._tx_buffer.raw[:got]
 
     # -- public state -----------------------------------------------------------------
     @property
