@@ -676,3 +676,47 @@ def test_trajectories_the_arm_cannot_follow_are_refused_and_change_nothing(ros_n
         assert float(worst["trajectory_cpu_max_ms"]) <= 10.0, worst
     finally:
         stop_all([proc])
+
+
+@pytest.mark.parametrize("reliability", ["reliable", "best_effort"])
+def test_the_state_subscription_takes_the_reliability_it_is_given(ros_node, tmp_path, reliability):
+    """state_reliability sets the /joint_states subscription's reliability (exo_planning.qos:
+    reliable in lockstep, best effort in real time), as the graph shows it to another process
+    (the graph carries no history policy)."""
+    from rclpy.qos import ReliabilityPolicy
+
+    expected = {"reliable": ReliabilityPolicy.RELIABLE, "best_effort": ReliabilityPolicy.BEST_EFFORT}[reliability]
+    proc = start_controller(tmp_path, state_reliability=reliability)
+    try:
+        mine = lambda: [  # noqa: E731
+            i for i in ros_node.get_subscriptions_info_by_topic("/joint_states") if i.node_name == "joint_controller"
+        ]
+        # 20 s: the controller's start-up (imports, compiled kernels from the cache) on a loaded machine
+        assert spin_until(ros_node, mine, 20.0), proc.output()
+        (info,) = mine()
+        assert info.qos_profile.reliability == expected
+    finally:
+        stop_all([proc])
+
+
+@pytest.mark.parametrize(
+    ("parameter", "line"),
+    [
+        ("state_reliability:=sometimes", "state_reliability 'sometimes': one of reliable | best_effort"),
+        ("safe_state:=float", "unknown safe state 'float'; choose from hold, zero"),
+        ("controller:=pid", "unknown controller 'pid'; choose from pd, smc, fsmc"),
+        ("shoulder_abduction.k1:=-5.0", "out of range Min: 0.0, Max: 200.0, value: -5.0"),
+    ],
+)
+def test_bad_parameters_are_refused_in_one_line_before_the_node_starts(tmp_path, parameter, line):
+    """A bad parameter at start: "joint_controller: <reason>" on one line, status 2, nothing
+    published (the process ends before its first entity spins)."""
+    refused = subprocess.run(
+        [CONTROLLER_EXE, "--ros-args", "-p", parameter],
+        capture_output=True,
+        text=True,
+        timeout=60,  # the node's imports on a loaded machine; a refusal itself takes no time
+    )
+    assert refused.returncode == 2, refused.stdout + refused.stderr
+    lines = refused.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("joint_controller: ") and line in lines[0], refused.stderr

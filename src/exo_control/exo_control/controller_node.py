@@ -41,9 +41,9 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
 from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import InvalidParameterValueException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool
@@ -58,7 +58,7 @@ from exo_control.reference import ReferenceQueue, ReferenceQueueError, segment_f
 from exo_msgs.msg import ControllerState, JointCommand, TrackingStatistics
 from exo_msgs.srv import SetControlMode
 from exo_planning.admission import segment_refusal, size_refusal
-from exo_planning.qos import every_sample_qos, latched_qos
+from exo_planning.qos import every_sample_qos, latched_qos, newest_state_qos
 from exo_planning.robot_model import ACTUATED_JOINTS, JointOrderError, joint_order, load_robot_model
 from exo_planning.spinning import run_nodes
 from exo_planning.stamps import seconds_to_stamp, stamp_to_seconds
@@ -120,6 +120,14 @@ class JointControllerNode(Node):
         )
         self.declare_parameter("watchdog_timeout_s", 0.1, describe(description="states older than this trip, s"))
         self.declare_parameter("safe_state", "hold", describe(description="after a watchdog trip: hold | zero"))
+        self.declare_parameter(
+            "state_reliability",
+            "reliable",
+            describe(
+                description="/joint_states subscription: reliable (lockstep) | best_effort (real time)",
+                read_only=True,
+            ),
+        )
         self.declare_parameter("transfer_time_s", 0.2, describe(description="bumpless transfer crossfade, s"))
         self.declare_parameter("diagnostics_period_s", 1.0, describe(description="/diagnostics period, s"))
         self.declare_parameter(
@@ -131,6 +139,7 @@ class JointControllerNode(Node):
             ),
         )
 
+        self._state_qos = newest_state_qos(self.get_parameter("state_reliability").value)
         user = self.get_parameter("user").value or None
         self._model = load_robot_model(user=user)
         gains = load_gains()
@@ -196,8 +205,7 @@ class JointControllerNode(Node):
         # publishers keep a long history (exo_planning.qos). The state subscription keeps
         # only the newest state: a controller that fell behind answers the pose the arm is
         # in, never a backlog of poses it has left (in lockstep one state is in flight at a
-        # time, so none is lost).
-        newest_state = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
+        # time, so none is lost); in real time it may be best effort (newest_state_qos).
         self._cmd_pub = self.create_publisher(JointCommand, "exo/joint_commands", every_sample_qos())
         self._state_pub = self.create_publisher(ControllerState, "exo/controller_state", every_sample_qos())
         self._monitor_pub = self.create_publisher(ControllerState, "exo/controller/monitor", 10)
@@ -207,7 +215,7 @@ class JointControllerNode(Node):
             TrackingStatistics, "exo/controller/tracking", latched_qos(TRACKING_HISTORY)
         )
         self._diag_pub = self.create_publisher(DiagnosticArray, "diagnostics", 10)
-        self.create_subscription(JointState, "joint_states", self._on_joint_state, newest_state)
+        self.create_subscription(JointState, "joint_states", self._on_joint_state, self._state_qos)
         # Raw: a message's size is checked before it is deserialized (exo_planning.admission).
         self.create_subscription(JointTrajectory, "exo/trajectory", self._on_trajectory, 10, raw=True)
         self.create_subscription(Bool, "exo/estop", self._on_estop_topic, 10)
@@ -578,7 +586,14 @@ def main(args=None) -> int:
     from exo_planning.trajectory import warm
 
     warm()  # the compiled sampler of the trajectory admission loads now, not at the first message
-    return run_nodes(JointControllerNode, args, program="joint_controller", freeze_gc=True)
+    return run_nodes(
+        JointControllerNode,
+        args,
+        program="joint_controller",
+        refused=(ValueError, InvalidParameterValueException),
+        refused_status=2,
+        freeze_gc=True,
+    )
 
 
 if __name__ == "__main__":

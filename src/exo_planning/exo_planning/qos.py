@@ -16,6 +16,13 @@ topics by polling the graph, may match a moment after the loop's first cycle) re
 samples still in the history, so a bag holds the run from its first cycle. Subscribers that
 want no history (the loop's own) stay volatile, which is compatible.
 
+The loop's own state subscription (the controller's /joint_states) keeps only the newest
+sample, and its reliability is the loop's mode (newest_state_qos): reliable in lockstep,
+where the plant waits for the answer to every state, so none may be lost; best effort in
+real time, where a state the arm has left is worth nothing, so a lost one is skipped and the
+controller never waits for a repair of it. A best-effort reader matches the reliable
+publisher; the recorder's reliable reader still receives every sample.
+
 State that a node must know the moment it matches (the controller's running totals and
 safety state, the e-stop) is published with latched_qos: reliable and transient-local, so a
 node that starts or reconnects later receives the latest samples at once instead of waiting
@@ -40,6 +47,18 @@ def every_sample_qos(depth: int = EVERY_SAMPLE_DEPTH) -> QoSProfile:
     )
 
 
+#: The reliabilities the loop's state subscription may take (newest_state_qos).
+STATE_RELIABILITIES = {"reliable": ReliabilityPolicy.RELIABLE, "best_effort": ReliabilityPolicy.BEST_EFFORT}
+
+
+def newest_state_qos(reliability: str) -> QoSProfile:
+    """KEEP_LAST(1), volatile, with reliability "reliable" (lockstep) or "best_effort" (real
+    time): for the loop's own subscription to the plant's states. ValueError for another name."""
+    if reliability not in STATE_RELIABILITIES:
+        raise ValueError(f"state_reliability {reliability!r}: one of {' | '.join(STATE_RELIABILITIES)}")
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=STATE_RELIABILITIES[reliability])
+
+
 def latched_qos(depth: int = 1) -> QoSProfile:
     """Reliable, transient-local, KEEP_LAST(depth): for latched state (publishers and the
     subscribers that want the latest sample on matching)."""
@@ -51,4 +70,4 @@ def latched_qos(depth: int = 1) -> QoSProfile:
     )
 
 
-__all__ = ["EVERY_SAMPLE_DEPTH", "every_sample_qos", "latched_qos"]
+__all__ = ["EVERY_SAMPLE_DEPTH", "STATE_RELIABILITIES", "every_sample_qos", "latched_qos", "newest_state_qos"]
