@@ -113,6 +113,10 @@ RUN_ELSEWHERE = {
     # src/exo_hw_bridge/README.md: the installed executable on a pseudo-terminal with the
     # emulated device at its far end (the port's name is the test's)
     "ros2 run exo_hw_bridge serial_bridge --ros-args -p port:=/dev/ttyACM0": "test/test_bridge_lifecycle.py::rig",
+    # src/exo_hw_bridge/README.md: the installed controller with the real-time subscription
+    "ros2 run exo_control joint_controller --ros-args -p state_reliability:=best_effort": (
+        "test/test_controller_node_ros.py::test_the_state_subscription_takes_the_reliability_it_is_given"
+    ),
     # src/exo_planning/README.md: the installed executable, the node and one shot
     "ros2 run exo_planning teach_pose": "test/test_teach_ros.py::teach",
     "ros2 run exo_planning teach_pose --task drinking --pose grasp": (

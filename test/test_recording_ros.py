@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import signal
 import sys
 import time
@@ -408,3 +409,40 @@ def test_the_recorder_refuses_bad_parameters_and_an_occupied_folder(tmp_path):
         occupied / "old_0.mcap"
     ).read_bytes() == b"precious"
     assert not (tmp_path / "never").exists() and not (tmp_path / "never2").exists()
+
+
+def test_a_stopped_recorder_takes_what_its_subscriptions_still_hold(ros_node, tmp_path):
+    """SIGINT ends the recording, not the node at once: messages that reached the recorder's
+    process but were not taken yet (here: published while it was suspended, as a recorder
+    starved by a real-time loop is) are still written. Without the drain the signal would shut
+    the context down and the bag would hold none of them."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+
+    # 100 JointStates: about 100 kB of datagrams, inside even a system-default socket
+    # buffer (208 KiB), so none needs a repair (which comes only with the 3 s heartbeat).
+    count = 100
+    topic = "/drain_probe/joint_states"
+    bag_dir = tmp_path / "bag"
+    rec = recorder(tmp_path, bag_dir, "rec_drain", f"topics:=['{topic}']", "discovery_period_s:=0.1")
+    pub = ros_node.create_publisher(JointState, topic, QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
+    try:
+        # 30 s: the recorder's start-up and one graph poll on a loaded machine
+        assert spin_until(ros_node, lambda: pub.get_subscription_count() > 0, 30.0), rec.output()
+        rec.popen.send_signal(signal.SIGSTOP)
+        for k in range(count):
+            pub.publish(JointState(name=JOINTS, position=[0.0] * 3, velocity=[float(k)] * 3, effort=[0.0] * 3))
+        rec.popen.send_signal(signal.SIGINT)
+        rec.popen.send_signal(signal.SIGCONT)
+        assert wait_exit(rec, 30.0) == 0, rec.output()
+    finally:
+        rec.popen.send_signal(signal.SIGCONT)
+        rec.stop()
+    log = rec.log_path.read_text(errors="replace")
+    info = yaml.safe_load((bag_dir / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    counts = {t["topic_metadata"]["name"]: t["message_count"] for t in info["topics_with_message_count"]}
+    assert counts.get(topic) == count, (counts, log)
+    # The signal's handler runs in the main thread at the first bytecode after the wait that
+    # the resumed process returns from, so at most one message is taken before it.
+    took = re.search(r"took (\d+) messages still held after the stop signal", log)
+    assert took is not None and int(took.group(1)) >= count - 1, log

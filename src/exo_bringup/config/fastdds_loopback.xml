@@ -18,6 +18,11 @@
       </interfaceWhiteList>
       <!-- participants of one domain on this machine that discovery probes for (rmw_fastrtps's LOCALHOST value) -->
       <maxInitialPeersRange>32</maxInitialPeersRange>
+      <!-- 4 MiB per receiving socket (the system default is 208 KiB, a tenth of a second of the
+           recorder's traffic): a reader whose process is not scheduled for a while (the recorder
+           beside a real-time loop) finds its datagrams queued rather than dropped. The kernel caps
+           it at net.core.rmem_max (docs/design-decisions.md, "DDS transport"). -->
+      <receiveBufferSize>4194304</receiveBufferSize>
     </transport_descriptor>
   </transport_descriptors>
   <participant profile_name="exo_loopback" is_default_profile="true">

@@ -8,7 +8,8 @@ Parameters (read once at start-up, hence read-only):
     flush_period_s (double)      close the chunk and flush the file this often (0.5 s): about
                                  the most a SIGKILL can lose (`exo bag recover` keeps the rest).
     discovery_period_s (double)  how often the ROS graph is polled for new topics (0.5 s).
-    subscription_depth (int)     history depth of each subscription (1000): room for bursts.
+    subscription_depth (int)     history depth of each subscription (10000): how far the recorder
+                                 may fall behind without losing a sample (20 s at 500 Hz).
     chunk_size (int)             bytes after which an MCAP chunk is closed (262144).
     compression (string)         chunk compression: lz4 | zstd | none (lz4).
     max_queued (int)             messages the writer thread may lag behind before it drops (100000).
@@ -22,6 +23,10 @@ other topics are reported once and retried on later polls. QoS follows rosbag2's
 only when every publisher offers reliable, transient-local only when every publisher offers it
 (so latched topics such as /rosout deliver their history); a subscription is re-created with the
 weaker policy when a new publisher would be incompatible.
+
+Stopping: SIGINT or SIGTERM ends the recording, not the node at once: the recorder first takes
+what its subscriptions still hold (on a loaded machine it may be seconds behind the loop; the
+subscription depth keeps those samples), at most DRAIN_LIMIT_S, then closes the bag.
 
 Published: /diagnostics (diagnostic_msgs/DiagnosticArray, 1 Hz): messages written, dropped
 (writer queue overflow + gaps in the publishers' sequence numbers), queued, per-topic counts.
@@ -58,6 +63,17 @@ from exo_planning.spinning import run_nodes
 
 #: Messages that arrive before /clock (use_sim_time) wait, at most this many, for a valid time.
 MAX_PRE_CLOCK = 10_000
+
+
+#: History depth of each subscription, messages: 20 s of a 500 Hz topic. A reader that falls
+#: further behind than its depth loses the oldest samples (the publishers' own histories only
+#: cover repairs); the recorder, a Python process beside a loop that may fill the machine,
+#: falls behind by seconds and catches up after the task (docs/interfaces.md, "QoS").
+SUBSCRIPTION_DEPTH = 10000
+#: After a signal: the longest the recorder keeps taking what its subscriptions hold, s (exo
+#: run gives each process 10 s to stop); a wait of DRAIN_QUIET_S with nothing to take ends it.
+DRAIN_LIMIT_S = 5.0
+DRAIN_QUIET_S = 0.05
 
 
 def _policy_name(policy) -> str:
@@ -131,7 +147,9 @@ class Recorder(Node):
         )
         self.declare_parameter("discovery_period_s", 0.5, _descriptor("graph poll period, s", p.PARAMETER_DOUBLE))
         self.declare_parameter(
-            "subscription_depth", 1000, _descriptor("subscription history depth", p.PARAMETER_INTEGER)
+            "subscription_depth",
+            SUBSCRIPTION_DEPTH,
+            _descriptor("subscription history depth", p.PARAMETER_INTEGER),
         )
         self.declare_parameter("chunk_size", 256 * 1024, _descriptor("MCAP chunk size, bytes", p.PARAMETER_INTEGER))
         self.declare_parameter("compression", "lz4", _descriptor("lz4 | zstd | none", p.PARAMETER_STRING))
@@ -177,6 +195,7 @@ class Recorder(Node):
         self._discover()
 
     def _set_up(self, discovery_period: float) -> None:
+        self.taken = 0  # messages taken from the subscriptions
         self._subscribed: dict[str, _Subscribed] = {}
         self._unresolvable: dict[str, str] = {}
         self._gaps = SequenceGapDetector()
@@ -256,6 +275,7 @@ class Recorder(Node):
         channel_id = entry.channel_id
 
         def on_message(data, info):
+            self.taken += 1
             log_ns = rosbag2_log_time_ns(info.get("received_timestamp", 0), clock_ns, use_sim_time)
             seq = info.get("publication_sequence_number")
             gap = observe(channel_id, seq)
@@ -342,6 +362,23 @@ class Recorder(Node):
         msg.header.stamp = self.get_clock().now().to_msg()
         self._diagnostics.publish(msg)
 
+    def drain(self, executor) -> int:
+        """After a stop signal: take what the subscriptions still hold until a wait of
+        DRAIN_QUIET_S finds nothing, at most DRAIN_LIMIT_S; returns how many were taken."""
+        for timer in (self._discovery_timer, self._diagnostics_timer):
+            timer.cancel()
+        start = self.taken
+        deadline = time.monotonic() + DRAIN_LIMIT_S
+        while time.monotonic() < deadline:
+            before, waited = self.taken, time.monotonic()
+            executor.spin_once(timeout_sec=DRAIN_QUIET_S)
+            if self.taken == before and time.monotonic() - waited >= DRAIN_QUIET_S:
+                break
+        drained = self.taken - start
+        if drained:
+            self.get_logger().info(f"took {drained} messages still held after the stop signal")
+        return drained
+
     def close(self) -> dict:
         """Stop recording: write what is queued, finish the MCAP file and metadata.yaml."""
         if self._closed:
@@ -376,18 +413,21 @@ class Recorder(Node):
 
 
 def main(args=None) -> int:
-    """Record until SIGINT or SIGTERM, then close the bag (summary, footer, metadata.yaml).
+    """Record until SIGINT or SIGTERM, take what the subscriptions still hold, then close the
+    bag (summary, footer, metadata.yaml).
 
-    rclpy.init installs its handlers for both signals (SignalHandlerOptions.ALL for the default
-    context): a signal shuts the context down and the spin ends (exo_planning.spinning.run_nodes
-    tells that end from a failure); the bag is closed in every case. SIGKILL cannot be handled:
+    A signal sets a flag (exo_planning.spinning.StopRequest), so the context stays valid for
+    the drain; the bag is closed in every case. SIGKILL cannot be handled:
     `exo bag recover` rebuilds that bag from the chunks flushed every flush_period_s.
     """
 
     def close_bag(nodes) -> None:
         nodes[0].close()
 
-    return run_nodes(Recorder, args, program="recorder", refused=(RecorderError,), closing=close_bag)
+    def drain(executor, nodes) -> None:
+        nodes[0].drain(executor)
+
+    return run_nodes(Recorder, args, program="recorder", refused=(RecorderError,), closing=close_bag, drain=drain)
 
 
 if __name__ == "__main__":

@@ -227,6 +227,9 @@ def system_nodes(options: SystemOptions) -> list:
                 # wall-clock stall is no physical hazard: the watchdog only has to catch a
                 # dead simulator (1 s). On hardware and in real time it stays 0.1 s.
                 "watchdog_timeout_s": 1.0 if (options.hardware == "sim" and options.mode == "lockstep") else 0.1,
+                # In lockstep the plant waits for the answer to every state, so none may be
+                # lost; in real time a lost state is skipped, never waited for (exo_planning.qos).
+                "state_reliability": "reliable" if options.mode == "lockstep" else "best_effort",
                 **user,
             },
             control_loop=options.hardware != "sim",

@@ -51,6 +51,17 @@ def test_emulated_device_gets_the_task_period_seed_and_link_the_bridge_opens():
     assert all(s.parameters.get("use_sim_time", False) is False for s in specs.values())
 
 
+@pytest.mark.parametrize(
+    ("hardware", "mode", "reliability"),
+    [("sim", "lockstep", "reliable"), ("sim", "realtime", "best_effort"), ("emulated", "realtime", "best_effort")],
+)
+def test_the_controller_takes_states_reliably_only_in_lockstep(hardware, mode, reliability):
+    """In lockstep the plant waits for the answer to every state; in real time a lost state is
+    skipped (exo_planning.qos.newest_state_qos)."""
+    specs = by_name(system_nodes(SystemOptions(hardware=hardware, mode=mode, bag_dir="/tmp/x/bag")))
+    assert specs["joint_controller"].parameters["state_reliability"] == reliability
+
+
 def test_ros_args_quote_strings_and_spell_booleans_and_lists():
     spec = by_name(system_nodes(SystemOptions(gravity="none", bag_dir="/tmp/b")))["joint_controller"]
     args = ros_args(spec)

@@ -66,6 +66,7 @@ from exo_hw_bridge.link_verdict import BRIDGE_STATUS_NAME
 from exo_hw_bridge.protocol import AckResult
 from exo_hw_bridge.transport import SerialTransport, TransportError
 from exo_msgs.msg import GloveCommand, GloveState, JointCommand
+from exo_planning.qos import every_sample_qos
 from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
 from exo_planning.spinning import run_nodes
 from exo_planning.stamps import split_ns, stamp_to_ns
@@ -76,10 +77,6 @@ SERVICE_ACK_TIMEOUT_S = 1.0
 READY_POLL_S = 0.01
 #: Reader thread: longest wait for input before the timers (acks, enable, glove) run, s.
 READER_WAIT_S = 0.005
-#: /joint_states: only the newest state is worth anything to a controller (a command computed
-#: from a queued older one answers a pose the arm has left), so the history is 1; reliable, so
-#: that reliable subscribers (recorder, tools) still match.
-LATEST_STATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
 #: /exo/joint_commands: only the newest command is written (an older one is already superseded);
 #: best effort, which matches a reliable or a best-effort controller.
 LATEST_COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
@@ -172,7 +169,10 @@ class SerialBridge(LifecycleNode):
         )
         self._configure_timeout_s = float(self.get_parameter("configure_timeout_s").value)
 
-        self._state_pub = self.create_publisher(JointState, "joint_states", LATEST_STATE_QOS)
+        # Every state counts for the recorder, so the writer keeps the every-sample history; the
+        # controller takes only the newest, best effort (`exo run` sets its state_reliability),
+        # so it never waits for the repair of a state the arm has left.
+        self._state_pub = self.create_publisher(JointState, "joint_states", every_sample_qos())
         self._glove_pub = self.create_publisher(GloveState, "exo/glove/state", 10)
         # A latched e-stop is announced again to every subscriber that matches later (a
         # restarted controller, a bridge restarted with a device fault pending): /exo/estop

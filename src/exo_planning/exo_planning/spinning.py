@@ -8,7 +8,9 @@ crash to print a traceback for: `shutdown_race` tells them from a real failure, 
 happens while the context is still valid.
 
 run_nodes is every long-running node's main(): init, build, spin on one single-threaded
-executor until a signal, and a clean end in every case.
+executor until a signal, and a clean end in every case. A node that must finish its work
+after a signal (the recorder takes what its subscriptions still hold) passes ``drain``: the
+signal then only sets a flag (StopRequest), and the drain runs with the context still valid.
 """
 
 from __future__ import annotations
@@ -21,6 +23,10 @@ from contextlib import contextmanager
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.signals import SignalHandlerOptions
+
+#: With a drain: the longest the spin waits before it looks at the stop flag again, s.
+STOP_POLL_S = 0.1
 
 
 def shutdown_race(exc: BaseException, context=None) -> bool:
@@ -45,6 +51,20 @@ def sigint_through_rclpy() -> None:
     signal.signal(signal.SIGINT, _sigint_seen_by_rclpy)
 
 
+class StopRequest:
+    """SIGINT and SIGTERM set ``requested`` instead of shutting the context down: for a node
+    that drains after a signal. Python runs the handler in the main thread between two
+    bytecodes, so a spin that returns every STOP_POLL_S sees it that soon."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, self._on_signal)
+
+    def _on_signal(self, signum, frame) -> None:
+        self.requested = True
+
+
 @contextmanager
 def signal_ends_normally(context=None) -> Iterator[None]:
     """Around a spin: a signal's end (ExternalShutdownException, KeyboardInterrupt, or the
@@ -67,6 +87,7 @@ def run_nodes(
     refused_status: int = 1,
     freeze_gc: bool = False,
     closing: Callable | None = None,
+    drain: Callable | None = None,
 ) -> int:
     """Run the nodes make_nodes() builds (one node or a list) on one single-threaded executor
     until a signal; returns the exit status.
@@ -78,9 +99,15 @@ def run_nodes(
     freeze_gc: move the start-up objects out of the collector's way before spinning (shorter
     GC pauses in a control loop). closing(nodes) runs before the nodes are destroyed, whatever
     the end (e.g. a recorder closing its file); a status it returns (an int) replaces 0.
+    drain(executor, nodes): after a signal (StopRequest), before closing, with the context
+    still valid: the nodes finish their work on the executor (bounded by the drain itself).
     """
-    sigint_through_rclpy()  # KeyboardInterrupt never lands inside rclpy
-    rclpy.init(args=args)
+    if drain is None:
+        sigint_through_rclpy()  # KeyboardInterrupt never lands inside rclpy
+        rclpy.init(args=args)
+    else:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+        stop = StopRequest()
     nodes: list = []
     executor = SingleThreadedExecutor()
     status = 0
@@ -92,7 +119,12 @@ def run_nodes(
                 executor.add_node(node)
             if freeze_gc:
                 gc.freeze()
-            executor.spin()
+            if drain is None:
+                executor.spin()
+            else:
+                while not stop.requested:
+                    executor.spin_once(timeout_sec=STOP_POLL_S)
+                drain(executor, nodes)
     except refused as exc:
         print(f"{program}: {exc}", file=sys.stderr)
         status = refused_status
@@ -110,4 +142,4 @@ def run_nodes(
     return status
 
 
-__all__ = ["run_nodes", "shutdown_race", "sigint_through_rclpy", "signal_ends_normally"]
+__all__ = ["StopRequest", "run_nodes", "shutdown_race", "sigint_through_rclpy", "signal_ends_normally"]
