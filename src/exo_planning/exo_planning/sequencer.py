@@ -118,6 +118,53 @@ def goal_refusal(
     return ""
 
 
+class EStopLatch:
+    """The task sequencer's e-stop latch, ROS-free: who set it, and when a reset clears it.
+
+    ``reason`` is None while clear. Two sources set it: an /exo/estop message
+    (on_estop_message) and controller totals in state "estop" (on_controller_safety). A reset
+    shows as totals in state "ok" after the latch was set; they clear it only once the
+    controller has been seen in "estop" since (it acknowledged the e-stop), or, for an
+    /exo/estop the controller never reported, once ack_timeout_s has passed since it (totals
+    in flight when the message came still say "ok" and must not clear it at once). Times are
+    the sequencer's clock, s, passed in.
+    """
+
+    def __init__(self) -> None:
+        self.reason: str | None = None
+        self.set_at_s = 0.0
+        self.acknowledged = False
+
+    def on_estop_message(self, source: str, now_s: float) -> bool:
+        """An /exo/estop true from source (the topic's name): True when it set the latch now."""
+        if self.reason is not None:
+            return False
+        self.reason, self.set_at_s, self.acknowledged = source, float(now_s), False
+        return True
+
+    def on_controller_safety(self, state: str, reason: str, now_s: float, ack_timeout_s: float) -> str | None:
+        """The controller's safety state in its latest totals; the reason of the latch it
+        cleared now (a reset seen), else None."""
+        if state == "estop":
+            if self.reason is None:
+                self.reason, self.set_at_s = f"controller: {reason or 'e-stop'}", float(now_s)
+            self.acknowledged = True
+        elif state == "ok" and self.reason is not None:
+            if self.acknowledged or now_s - self.set_at_s > ack_timeout_s:
+                cleared, self.reason = self.reason, None
+                return cleared
+        return None
+
+
+def controller_silence(*, states_seen: int, silent_s: float | None, timeout_s: float) -> float | None:
+    """How long the controller's totals have been silent (steady clock, s) when that means it
+    is lost, else None: the run has seen its totals (states_seen > 0), a limit is set
+    (timeout_s > 0) and silent_s (None: never heard) exceeds it."""
+    if states_seen and timeout_s > 0.0 and silent_s is not None and silent_s > timeout_s:
+        return silent_s
+    return None
+
+
 class SequencerError(ValueError):
     """A task run cannot be made or fed as asked (bad time, shape, infeasible approach)."""
 

@@ -47,8 +47,10 @@ from exo_planning.sequencer import (
     ABORTING_SAFETY_STATES,
     DEFAULT_USER_TASK_DIR,
     ControllerReference,
+    EStopLatch,
     SequencerError,
     TaskRun,
+    controller_silence,
     find_task,
     goal_refusal,
 )
@@ -140,9 +142,7 @@ class TaskSequencer(Node):
         self._job: _Job | None = None
         self._prepared = None  # (goal request, Task) checked by the goal callback
         self._accept_refusals = {}  # goal id (bytes) -> reason, when a start raced another
-        self._estop: str | None = None  # reason while the e-stop latch is set
-        self._estop_at = 0.0
-        self._estop_acked = False
+        self._estop = EStopLatch()  # exo_planning.sequencer: set by /exo/estop or the controller
         self._ctrl: ControllerReference | None = None  # the controller's latest reference
         self._ctrl_arrival = (
             None  # steady-clock time it arrived, s (a sim clock in fast lockstep or before /clock would mislead)
@@ -225,7 +225,7 @@ class TaskSequencer(Node):
         """Why no task can start now ('' when one can; exo_planning.sequencer.goal_refusal). Caller holds the lock."""
         job = self._job
         return goal_refusal(
-            estop=self._estop,
+            estop=self._estop.reason,
             controller_safety=self._ctrl_safety,
             running_task=job.run.task.name if job is not None and job.state == "running" else None,
             require_controller=bool(self._param("require_controller_state")),
@@ -385,11 +385,7 @@ class TaskSequencer(Node):
         if not msg.data:
             return
         with self._lock:
-            fresh = self._estop is None
-            if fresh:
-                self._estop = self._estop_topic
-                self._estop_at = self._now()
-                self._estop_acked = False
+            fresh = self._estop.on_estop_message(self._estop_topic, self._now())
         if fresh:
             self.get_logger().error(f"e-stop ({self._estop_topic}): task aborted; a new goal is needed after the reset")
         self._abort(f"e-stop ({self._estop_topic}): motors off; reset the controller, then send a new goal")
@@ -426,15 +422,11 @@ class TaskSequencer(Node):
             if np.all(np.isfinite(q)) and np.all(np.isfinite(dq)):
                 self._ctrl = ControllerReference(stamp, q, dq)
             job = self._job if self._job is not None and self._job.state == "running" else None
-            if state == "estop":
-                fresh = self._estop is None
-                if fresh:
-                    self._estop = f"controller: {reason or 'e-stop'}"
-                self._estop_acked = True
-            elif state == "ok" and self._estop is not None:
-                if self._estop_acked or now - self._estop_at > float(self._param("estop_ack_timeout_s")):
-                    self.get_logger().info(f"e-stop ({self._estop}) reset seen: ready for a new goal")
-                    self._estop = None
+            cleared = self._estop.on_controller_safety(
+                state, reason, now, ack_timeout_s=float(self._param("estop_ack_timeout_s"))
+            )
+            if cleared is not None:
+                self.get_logger().info(f"e-stop ({cleared}) reset seen: ready for a new goal")
             if job is not None:
                 job.run.observe_totals(totals, safety_reason=reason)
                 job.states_seen += 1
@@ -477,9 +469,12 @@ class TaskSequencer(Node):
     def _controller_lost_locked(self, job) -> bool:
         """Abort job when the controller's statistics stopped for controller_timeout_s of
         the steady clock; True when it did. Caller holds the lock."""
-        timeout = float(self._param("controller_timeout_s"))
-        silent = time.monotonic() - self._ctrl_arrival if self._ctrl_arrival is not None else 0.0
-        if not (job.states_seen and timeout > 0.0 and silent > timeout):
+        silent = controller_silence(
+            states_seen=job.states_seen,
+            silent_s=None if self._ctrl_arrival is None else time.monotonic() - self._ctrl_arrival,
+            timeout_s=float(self._param("controller_timeout_s")),
+        )
+        if silent is None:
             return False
         self._finish_locked(
             job, "aborted", f"no controller tracking statistics for {silent:.2f} s (steady clock): controller lost"

@@ -10,9 +10,11 @@ from exo_planning.robot_model import load_robot_model
 from exo_planning.sequencer import (
     APPROACH_TOLERANCE_RAD,
     MAX_REFERENCE_AGE_S,
+    EStopLatch,
     SequencerError,
     TaskRun,
     available_tasks,
+    controller_silence,
     find_task,
     goal_refusal,
     stop_segment,
@@ -393,3 +395,53 @@ def test_goal_refusal_orders_its_reasons_e_stop_first():
     everything = {**READY, "estop": "operator", "controller_safety": ("fault", "x"), "running_task": "eating"}
     assert goal_refusal(**everything).startswith("e-stop is active")
     assert goal_refusal(**{**everything, "estop": None}).startswith("the controller is in fault")
+
+
+# --- e-stop latch and controller loss (the node's policies, explicit times) ----------------
+
+
+def test_an_estop_message_latches_until_the_controller_acknowledges_and_resets():
+    latch = EStopLatch()
+    assert latch.on_estop_message("/exo/estop", 10.0) and latch.reason == "/exo/estop"
+    assert not latch.on_estop_message("/exo/estop", 10.5)  # already set: not fresh, time kept
+    assert latch.set_at_s == 10.0
+    # Totals in flight when the message came still say "ok": they do not clear it.
+    assert latch.on_controller_safety("ok", "", 10.2, ack_timeout_s=1.0) is None and latch.reason == "/exo/estop"
+    assert latch.on_controller_safety("estop", "topic", 10.3, ack_timeout_s=1.0) is None
+    assert latch.acknowledged and latch.reason == "/exo/estop"  # the first source's reason stays
+    # After the acknowledgement an "ok" is the reset, however soon.
+    assert latch.on_controller_safety("ok", "", 10.35, ack_timeout_s=1.0) == "/exo/estop"
+    assert latch.reason is None
+
+
+def test_an_estop_the_controller_never_reports_clears_after_the_acknowledgement_timeout():
+    latch = EStopLatch()
+    latch.on_estop_message("/exo/estop", 5.0)
+    assert latch.on_controller_safety("ok", "", 6.0, ack_timeout_s=1.0) is None  # exactly 1 s: not past it
+    assert latch.on_controller_safety("ok", "", 6.01, ack_timeout_s=1.0) == "/exo/estop"
+
+
+def test_the_controller_sets_the_latch_itself_and_a_fault_leaves_it_alone():
+    latch = EStopLatch()
+    assert latch.on_controller_safety("fault", "velocity trip", 1.0, ack_timeout_s=1.0) is None
+    assert latch.reason is None  # a fault is refused through the controller's state, not latched here
+    latch.on_controller_safety("estop", "", 2.0, ack_timeout_s=1.0)
+    assert latch.reason == "controller: e-stop"
+    assert latch.on_controller_safety("fault", "x", 2.5, ack_timeout_s=1.0) is None and latch.reason is not None
+    assert latch.on_controller_safety("ok", "", 2.6, ack_timeout_s=1.0) == "controller: e-stop"
+
+
+@pytest.mark.parametrize(
+    ("states_seen", "silent_s", "timeout_s", "lost"),
+    [
+        (0, 5.0, 1.0, None),  # the run has not heard the controller yet: not a loss
+        (3, None, 1.0, None),  # never heard at all
+        (3, 1.0, 1.0, None),  # at the limit
+        (3, 1.5, 1.0, 1.5),
+        (3, 99.0, 0.0, None),  # 0: no limit
+    ],
+)
+def test_controller_silence_is_a_loss_only_past_the_limit_of_a_run_that_heard_it(
+    states_seen, silent_s, timeout_s, lost
+):
+    assert controller_silence(states_seen=states_seen, silent_s=silent_s, timeout_s=timeout_s) == lost
