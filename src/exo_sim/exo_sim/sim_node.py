@@ -484,7 +484,8 @@ class SimNode(Node):
             self._step(self._command_in_force())
 
     def _realtime_tick(self):
-        late = self._schedule.elapsed_periods(time.monotonic()) - self._schedule.periods
+        now = time.monotonic()  # one reading: the log's count is the steps due() takes
+        late = self._schedule.elapsed_periods(now) - self._schedule.periods
         if late >= STALL_LOG_STEPS:
             self.get_logger().warning(
                 f"realtime: this tick came {late * self._period * 1e3:.0f} ms late: "
@@ -492,7 +493,7 @@ class SimNode(Node):
                 f"(t = {self._sim.time_s:.3f} s)",
                 throttle_duration_sec=1.0,
             )
-        for _ in range(self._schedule.due(time.monotonic())):  # a stalled process skips the excess
+        for _ in range(self._schedule.due(now)):  # a stalled process skips the excess
             if not self._policy.answered:
                 self._counts["late_commands"] += 1
             self._step(self._command_in_force())
