@@ -82,6 +82,7 @@ from exo_bringup.console_core import (
 from exo_msgs.action import ExecuteTask
 from exo_msgs.msg import ControllerState, GloveCommand, GloveState, TaskStatus
 from exo_msgs.srv import SetControlMode
+from exo_planning.qos import event_qos
 from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
 from exo_planning.spinning import signal_ends_normally
 from exo_planning.stamps import stamp_to_seconds
@@ -221,7 +222,7 @@ class OperatorConsole(Node):
         self.create_subscription(ParameterEvent, "/parameter_events", self._on_parameter_event, 50)
         self.create_subscription(Log, "/rosout", self._on_log, 50)
         self.estop_pub = self.create_publisher(Bool, "exo/estop", 10)
-        self.glove_pub = self.create_publisher(GloveCommand, "exo/glove/command", 10)
+        self.glove_pub = self.create_publisher(GloveCommand, "exo/glove/command", event_qos())
         self.clients_ = {
             "set_mode": self.create_client(SetControlMode, "exo/controller/set_mode"),
             "set_parameters": self.create_client(SetParameters, f"{self.controller_node}/set_parameters"),

@@ -66,7 +66,7 @@ from exo_hw_bridge.link_verdict import BRIDGE_STATUS_NAME
 from exo_hw_bridge.protocol import AckResult
 from exo_hw_bridge.transport import SerialTransport, TransportError
 from exo_msgs.msg import GloveCommand, GloveState, JointCommand
-from exo_planning.qos import every_sample_qos
+from exo_planning.qos import event_qos, every_sample_qos
 from exo_planning.robot_model import ACTUATED_JOINTS, load_robot_model
 from exo_planning.spinning import run_nodes
 from exo_planning.stamps import split_ns, stamp_to_ns
@@ -173,7 +173,7 @@ class SerialBridge(LifecycleNode):
         # controller takes only the newest, best effort (`exo run` sets its state_reliability),
         # so it never waits for the repair of a state the arm has left.
         self._state_pub = self.create_publisher(JointState, "joint_states", every_sample_qos())
-        self._glove_pub = self.create_publisher(GloveState, "exo/glove/state", 10)
+        self._glove_pub = self.create_publisher(GloveState, "exo/glove/state", event_qos())
         # A latched e-stop is announced again to every subscriber that matches later (a
         # restarted controller, a bridge restarted with a device fault pending): /exo/estop
         # stays volatile so that any publisher (a console, `ros2 topic pub`) reaches every

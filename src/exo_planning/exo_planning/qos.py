@@ -23,6 +23,10 @@ real time, where a state the arm has left is worth nothing, so a lost one is ski
 controller never waits for a repair of it. A best-effort reader matches the reliable
 publisher; the recorder's reliable reader still receives every sample.
 
+Low-rate topics whose every message belongs in the record (task status, trajectories, glove
+commands and states) keep EVENT_DEPTH on the publisher's side (event_qos), for the same
+reason at their rate.
+
 State that a node must know the moment it matches (the controller's running totals and
 safety state, the e-stop) is published with latched_qos: reliable and transient-local, so a
 node that starts or reconnects later receives the latest samples at once instead of waiting
@@ -45,6 +49,19 @@ def every_sample_qos(depth: int = EVERY_SAMPLE_DEPTH) -> QoSProfile:
         reliability=ReliabilityPolicy.RELIABLE,
         durability=DurabilityPolicy.TRANSIENT_LOCAL,
     )
+
+
+#: History of the low-rate topics whose every message belongs in the record (task status,
+#: trajectories, glove commands and states), messages: 10 s of a 10 Hz topic, for a reader
+#: (the recorder beside a real-time loop) that falls seconds behind; the writer needs it to
+#: repair what that reader's socket dropped.
+EVENT_DEPTH = 100
+
+
+def event_qos() -> QoSProfile:
+    """Reliable, volatile, KEEP_LAST(EVENT_DEPTH): for the publishers of low-rate topics whose
+    every message counts (the defaults of a plain depth, only deeper)."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=EVENT_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
 
 
 #: The reliabilities the loop's state subscription may take (newest_state_qos).
@@ -70,4 +87,12 @@ def latched_qos(depth: int = 1) -> QoSProfile:
     )
 
 
-__all__ = ["EVERY_SAMPLE_DEPTH", "STATE_RELIABILITIES", "every_sample_qos", "latched_qos", "newest_state_qos"]
+__all__ = [
+    "EVENT_DEPTH",
+    "EVERY_SAMPLE_DEPTH",
+    "STATE_RELIABILITIES",
+    "event_qos",
+    "every_sample_qos",
+    "latched_qos",
+    "newest_state_qos",
+]

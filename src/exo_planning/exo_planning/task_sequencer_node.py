@@ -41,7 +41,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from exo_msgs.action import ExecuteTask
 from exo_msgs.msg import GloveCommand, TaskStatus, TrackingStatistics
 from exo_msgs.srv import StartTask
-from exo_planning.qos import latched_qos
+from exo_planning.qos import event_qos, latched_qos
 from exo_planning.robot_model import ACTUATED_JOINTS, joint_order, load_robot_model
 from exo_planning.sequencer import (
     ABORTING_SAFETY_STATES,
@@ -155,9 +155,9 @@ class TaskSequencer(Node):
         # the node wakes at the rate of the clock and of the controller's statistics.
         quiet_pub = {"event_callbacks": PublisherEventCallbacks(use_default_callbacks=False)}
         quiet_sub = {"event_callbacks": SubscriptionEventCallbacks(use_default_callbacks=False)}
-        self._traj_pub = self.create_publisher(JointTrajectory, "exo/trajectory", 10, **quiet_pub)
-        self._glove_pub = self.create_publisher(GloveCommand, "exo/glove/command", 10, **quiet_pub)
-        self._status_pub = self.create_publisher(TaskStatus, "exo/task/status", 10, **quiet_pub)
+        self._traj_pub = self.create_publisher(JointTrajectory, "exo/trajectory", event_qos(), **quiet_pub)
+        self._glove_pub = self.create_publisher(GloveCommand, "exo/glove/command", event_qos(), **quiet_pub)
+        self._status_pub = self.create_publisher(TaskStatus, "exo/task/status", event_qos(), **quiet_pub)
         # The score comes from the controller's running totals, a few per control period:
         # the sequencer is not woken by every control cycle.
         self.create_subscription(

@@ -83,7 +83,7 @@ from std_srvs.srv import Trigger
 from exo_msgs.msg import GloveCommand, GloveState, JointCommand
 from exo_msgs.srv import InjectDisturbance, ResetSim, SetPayload
 from exo_planning.glove import GloveSchedule
-from exo_planning.qos import every_sample_qos
+from exo_planning.qos import event_qos, every_sample_qos
 from exo_planning.robot_model import (
     ACTUATED_JOINTS,
     JointCountError,
@@ -216,7 +216,7 @@ class SimNode(Node):
         # (exo_planning.qos); the command subscription keeps a short one.
         self._state_pub = self.create_publisher(JointState, "joint_states", every_sample_qos())
         self._clock_pub = self.create_publisher(ClockMsg, "/clock", every_sample_qos())  # the bag's time line
-        self._glove_pub = self.create_publisher(GloveState, "exo/glove/state", 10)
+        self._glove_pub = self.create_publisher(GloveState, "exo/glove/state", event_qos())
         self._diag_pub = self.create_publisher(DiagnosticArray, "diagnostics", 10)
         self._cmd_sub = self.create_subscription(JointCommand, "exo/joint_commands", self._on_command, reliable)
         self.create_subscription(GloveCommand, "exo/glove/command", self._on_glove, 10)
