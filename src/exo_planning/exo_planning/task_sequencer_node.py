@@ -131,7 +131,11 @@ class TaskSequencer(Node):
             "abort a running task when the controller's tracking statistics stop for this long (steady clock), s;"
             " 0 = never",
         )
-        declare("result_grace_s", 0.2, "after the task's end, wait this long for its last controller states, s")
+        # The closing totals come within a decimation (20 ms) of the end, so the grace only runs
+        # out when they are missing; in real time the sequencer's clock runs on while the
+        # process waits for a core, with the totals queued, so the grace is the controller-loss
+        # limit's second, not a fraction of it.
+        declare("result_grace_s", 1.0, "after the task's end, wait this long for its last controller states, s")
         declare("estop_ack_timeout_s", 1.0, "an /exo/estop is cleared by 'ok' states only this long after it, s")
         declare("grip_strength", 1.0, "GloveCommand.grip_strength of a close command, 0..1")
 
